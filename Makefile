@@ -1,0 +1,70 @@
+# priors3d: every target sets up what is missing first (virtual environment, packages, system
+# library for open3d, Jupyter kernel), so a fresh clone needs nothing but `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+KERNEL := priors3d
+STAMP := $(VENV)/.priors3d-installed
+RESULTS ?= results
+
+.PHONY: setup test unit notebooks nbval reproduce lab student bench clean-results system-libs kernel
+
+setup: system-libs $(STAMP) kernel
+
+# open3d's Python wheel links against libusb-1.0 (absent on minimal Debian/Ubuntu images).
+system-libs:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing libusb-1.0-0 (needed by open3d)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0; \
+	  else \
+	    echo "open3d needs the system library libusb-1.0. Run: sudo apt-get install -y libusb-1.0-0"; \
+	    exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): requirements.txt pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-deps -e .
+	@# open3d brings dash, whose old-style JupyterLab extension makes JupyterLab ask for a
+	@# rebuild at every start; the extension is unused here, so its source archive is removed.
+	rm -f $(VENV)/share/jupyter/lab/extensions/dash-jupyterlab*.tgz
+	@touch $(STAMP)
+
+kernel: $(STAMP)
+	@test -f $(VENV)/share/jupyter/kernels/$(KERNEL)/kernel.json || \
+	  $(PY) -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "Python (priors3d)"
+
+# Unit tests first, then every notebook through papermill in QUICK mode.
+test: setup
+	$(PY) -m pytest tests/unit tests/notebooks
+
+unit: setup
+	$(PY) -m pytest tests/unit
+
+notebooks: setup
+	$(PY) -m pytest tests/notebooks
+
+# nbval runs the notebooks as they are; QUICK mode comes from the environment variable.
+nbval: setup
+	PRIORS3D_QUICK=1 $(PY) -m pytest --nbval-lax -p no:cacheprovider notebooks/
+
+# The main job: the whole pipeline, resumable (a second run skips finished, valid steps).
+reproduce: setup
+	$(PY) -m priors3d reproduce --out $(RESULTS)
+
+bench: setup
+	$(PY) -m priors3d bench fusion
+
+student: setup
+	$(PY) -m priors3d student --out student
+
+lab: setup
+	$(VENV)/bin/jupyter lab --notebook-dir=notebooks \
+	  --MappingKernelManager.default_kernel_name=$(KERNEL)
+
+clean-results:
+	rm -rf $(RESULTS)

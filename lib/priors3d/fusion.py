@@ -1,0 +1,189 @@
+"""TSDF volumetric fusion of RGB-D frames (Curless and Levoy 1996; dissertation Section 2.1.2).
+
+For every voxel centre ``p`` and a frame with depth map ``D``, intrinsics ``K`` and pose
+``cam_to_world``:
+
+1. move ``p`` into the camera frame, ``q = world_to_cam @ p``, and project it to the nearest pixel
+   ``(u, v) = round(K q / q_z)``;
+2. the *projective* signed distance along the camera's z axis is ``sdf = (D[v, u] - q_z) / voxel_size``
+   (voxel units; positive in front of the surface);
+3. voxels with a valid depth and ``sdf >= -trunc`` are updated with ``t = min(sdf, trunc)`` by the
+   running weighted average ``tsdf <- (w tsdf + t) / (w + 1)``, ``w <- w + 1``; voxels farther than
+   ``trunc`` behind the surface are occluded and keep their value.
+
+Voxels in front of the surface beyond the truncation receive ``+trunc``: observed free space.
+Unobserved voxels have ``weight == 0`` (their ``tsdf`` is ``+trunc`` and means nothing).
+
+The work is vectorised in torch over the voxels of the frame's view frustum: the voxels that can be
+updated lie between the camera centre and the farthest measured depth plus the truncation, so only
+the grid's intersection with that frustum's bounding box is visited.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import trimesh
+
+from .geometry import VoxelGrid, check_intrinsics, check_pose, invert_pose
+from .representations import marching_cubes
+
+__all__ = ["TSDFVolume"]
+
+
+class TSDFVolume:
+    """A dense TSDF volume that integrates depth (and optionally colour) frames.
+
+    Args:
+        grid: the voxel grid the volume covers.
+        trunc_voxels: truncation in voxels (3, as in the dissertation, Section 3.4).
+        device: torch device for the volume and the computation.
+        color: also fuse per-voxel colour (running average with the same weights).
+
+    Attributes:
+        tsdf: (X, Y, Z) float32 tensor, signed distance in voxel units clamped to [-trunc, trunc].
+        weight: (X, Y, Z) float32 tensor, number of frames that observed each voxel (0 = unobserved).
+        color: (X, Y, Z, 3) float32 tensor in [0, 1], or None without ``color=True``.
+    """
+
+    def __init__(self, grid: VoxelGrid, trunc_voxels: float = 3.0, device="cpu", color: bool = False):
+        if not isinstance(grid, VoxelGrid):
+            raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+        if not (np.isfinite(trunc_voxels) and trunc_voxels > 0):
+            raise ValueError(f"trunc_voxels={trunc_voxels!r} must be a positive number of voxels")
+        self.grid = grid
+        self.trunc = float(trunc_voxels)
+        self.device = torch.device(device)
+        self.tsdf = torch.full(grid.shape, self.trunc, dtype=torch.float32, device=self.device)
+        self.weight = torch.zeros(grid.shape, dtype=torch.float32, device=self.device)
+        self.color = torch.zeros((*grid.shape, 3), dtype=torch.float32, device=self.device) if color else None
+        self.frames_integrated = 0
+
+    @property
+    def observed(self) -> torch.Tensor:
+        """(X, Y, Z) bool tensor, True where at least one frame observed the voxel."""
+        return self.weight > 0
+
+    @torch.no_grad()
+    def integrate(self, depth, K, cam_to_world, color=None) -> int:
+        """Fuse one frame into the volume.
+
+        Args:
+            depth: (H, W) depth in metres along the camera's z (numpy or torch). 0, negative, NaN and
+                inf are no measurement and never change the volume.
+            K: (3, 3) pinhole intrinsics with positive focal lengths.
+            cam_to_world: (4, 4) rigid camera-to-world pose.
+            color: (H, W, 3) RGB, uint8 in [0, 255] or float in [0, 1]; required iff the volume fuses
+                colour.
+        Returns:
+            The number of voxels updated by this frame.
+        """
+        depth_t = self._check_depth(depth)
+        K = check_intrinsics(K, "K")
+        cam_to_world = check_pose(cam_to_world, "cam_to_world")
+        color_t = self._check_color(color, depth_t.shape)
+        height, width = depth_t.shape
+
+        window = self._frustum_window(depth_t, K, cam_to_world)
+        if window is None:
+            self.frames_integrated += 1
+            return 0
+        start, stop = window
+
+        world_to_cam = invert_pose(cam_to_world)
+        proj = torch.as_tensor(K @ world_to_cam[:3], dtype=torch.float32, device=self.device)
+        vs = self.grid.voxel_size
+        centres = [
+            torch.arange(int(start[a]), int(stop[a]), device=self.device, dtype=torch.float32).add_(0.5).mul_(vs).add_(self.grid.origin[a])
+            for a in range(3)
+        ]
+        win = tuple(slice(int(a), int(b)) for a, b in zip(start, stop))
+        color_win = None if self.color is None else self.color[win]
+        updated = fuse_window(
+            *centres, proj, depth_t.reshape(-1), self.tsdf[win], self.weight[win],
+            color_win, None if color_t is None else color_t.reshape(-1, 3), width, height, vs, self.trunc,
+        )
+        self.frames_integrated += 1
+        return int(updated)
+
+    def extract_mesh(self) -> trimesh.Trimesh:
+        """Zero level set of the observed TSDF as a world-space mesh (coloured if colour is fused)."""
+        return marching_cubes(self.tsdf, self.grid, level=0.0, valid=self.observed, colors=self.color)
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _check_depth(self, depth) -> torch.Tensor:
+        depth_t = torch.as_tensor(depth, device=self.device)
+        if depth_t.ndim != 2:
+            raise ValueError(f"depth must be a 2D (H, W) map in metres, got shape {tuple(depth_t.shape)}")
+        if not depth_t.is_floating_point():
+            raise TypeError(f"depth must be a float array of metres, got dtype {depth_t.dtype} (convert millimetres with depth / 1000)")
+        if depth_t.numel() == 0:
+            raise ValueError("depth must not be empty")
+        depth_t = depth_t.to(torch.float32)
+        return torch.where(torch.isfinite(depth_t) & (depth_t > 0), depth_t, torch.zeros((), device=self.device))
+
+    def _check_color(self, color, hw) -> torch.Tensor | None:
+        if self.color is None:
+            if color is not None:
+                raise ValueError("color was given but the volume was built with color=False")
+            return None
+        if color is None:
+            raise ValueError("color is required: the volume was built with color=True")
+        color_t = torch.as_tensor(color, device=self.device)
+        if tuple(color_t.shape) != (*hw, 3):
+            raise ValueError(f"color must have shape {(*hw, 3)} to match depth, got {tuple(color_t.shape)}")
+        if color_t.dtype == torch.uint8:
+            return color_t.to(torch.float32) / 255.0
+        return color_t.to(torch.float32)
+
+    def _frustum_window(self, depth_t: torch.Tensor, K: np.ndarray, cam_to_world: np.ndarray):
+        """Index window [start, stop) of the grid inside the bounding box of the view frustum that
+        ends at the farthest valid depth plus the truncation; None when the frame sees nothing."""
+        far = float(depth_t.max())
+        if far <= 0:
+            return None
+        far += self.trunc * self.grid.voxel_size
+        height, width = depth_t.shape
+        corners_px = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [-0.5, height - 0.5], [width - 0.5, height - 0.5]])
+        rays = np.stack([(corners_px[:, 0] - K[0, 2]) / K[0, 0], (corners_px[:, 1] - K[1, 2]) / K[1, 1], np.ones(4)], 1)
+        pts_cam = np.concatenate([np.zeros((1, 3)), rays * far], 0)
+        pts = pts_cam @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+        start, stop = self.grid.index_window(pts.min(0), pts.max(0))
+        if (stop <= start).any():
+            return None
+        return start, stop
+
+
+def fuse_window(c0, c1, c2, proj, depth, tsdf, weight, color, rgb, width: int, height: int, voxel_size: float, trunc: float):
+    """Fuse one frame into a window of the volume, in place; returns the number of updated voxels.
+
+    Args:
+        c0, c1, c2: (X,), (Y,), (Z,) float32 world coordinates of the window's voxel centres per axis.
+        proj: (3, 4) float32 world-to-image matrix K [R | t].
+        depth: (H * W,) float32 depth, 0 where invalid.
+        tsdf, weight: (X, Y, Z) float32 views of the volume's window, updated in place.
+        color, rgb: (X, Y, Z, 3) view of the colour volume and (H * W, 3) frame colours, or both None.
+    """
+    # Image coordinates through P (origin + (idx + 0.5) s), a sum of per-axis terms.
+    su, sv, z = (
+        (c0[:, None, None] * proj[r, 0] + proj[r, 3]) + (c1[None, :, None] * proj[r, 1] + c2[None, None, :] * proj[r, 2])
+        for r in range(3)
+    )
+    inv_z = z.reciprocal()
+    u = su.mul_(inv_z).round_()
+    v = sv.mul_(inv_z).round_()
+    in_view = (z > 0) & (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+    # Each voxel's depth measurement (pixel 0 stands in outside the view; masked below).
+    pixel = v.mul_(width).add_(u).masked_fill_(~in_view, 0.0).long()
+    measured = depth[pixel]
+    sdf = measured.sub(z).div_(voxel_size)
+    update = in_view & (measured > 0) & (sdf >= -trunc)
+    new = sdf.clamp_(max=trunc)
+    w_new = weight + 1.0
+    tsdf.copy_(torch.where(update, tsdf.mul(weight).add_(new).div_(w_new), tsdf))
+    if color is not None:
+        blended = (color * weight[..., None]).add_(rgb[pixel]).div_(w_new[..., None])
+        color.copy_(torch.where(update[..., None], blended, color))
+    weight.add_(update.to(weight.dtype))
+    return update.sum()
+

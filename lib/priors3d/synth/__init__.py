@@ -1,0 +1,1 @@
+"""Synthetic data: virtual RGB-D scanning of meshes (:mod:`.scanner`)."""
