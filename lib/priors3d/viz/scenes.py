@@ -16,8 +16,14 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import pyvista as pv
-import trimesh
+
+# Without a display, VTK's wheel would try X first and print a warning before falling back; EGL
+# renders off-screen directly (Mesa's libEGL on a CPU-only machine).
+if not os.environ.get("DISPLAY") and "VTK_DEFAULT_OPENGL_WINDOW" not in os.environ:
+    os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkEGLRenderWindow"
+
+import pyvista as pv  # noqa: E402
+import trimesh  # noqa: E402
 
 __all__ = ["jupyter_backend", "is_live_jupyter", "new_plotter", "show", "to_pyvista", "points_to_pyvista"]
 
