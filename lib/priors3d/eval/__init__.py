@@ -1,5 +1,5 @@
 """Evaluation metrics. :mod:`.surface`: distances between reconstructed and true surfaces."""
 
-from .surface import chamfer_distance
+from .surface import chamfer_distance, mesh_chamfer_distance, point_to_mesh_distance
 
-__all__ = ["chamfer_distance"]
+__all__ = ["chamfer_distance", "mesh_chamfer_distance", "point_to_mesh_distance"]
