@@ -613,7 +613,8 @@ def check_data_small(repo: Path) -> Result:
                    if p.is_file() and p.relative_to(folder).as_posix() not in listed)
     note = f"; {len(extra)} unlisted file(s), e.g. {extra[0]}" if extra else ""
     total = sum(entry["bytes"] for entry in files.values())
-    return Result(name, OK, f"{len(files)} files, {total} bytes, all match the manifest{note}")
+    count = f"{len(files)} file" + ("" if len(files) == 1 else "s")
+    return Result(name, OK, f"{count}, {total} bytes, all match the manifest{note}")
 
 
 # ------------------------------------------------------------------------------------ run, report

@@ -20,12 +20,14 @@ slanted surfaces and depth edges.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import open3d as o3d
 
 from ..geometry import VoxelGrid, check_intrinsics, check_pose
 
-__all__ = ["Open3DBlockFusion", "Open3DUniformFusion"]
+__all__ = ["Open3DBlockFusion", "Open3DUniformFusion", "run_fusion_benchmark"]
 
 
 def _open3d_intrinsics(K) -> np.ndarray:
@@ -114,3 +116,73 @@ class Open3DUniformFusion:
         )
         intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         self.volume.integrate(rgbd, intr, np.linalg.inv(check_pose(cam_to_world)))
+
+
+def _time_integration(volume, frames, K) -> float:
+    start = time.perf_counter()
+    for depth, pose in frames:
+        volume.integrate(depth, K, pose)
+    return time.perf_counter() - start
+
+
+def run_fusion_benchmark(num_frames: int = 100, width: int = 320, height: int = 240, voxel_size: float = 0.04,
+                         rounds: int = 3, profile: bool = False, progress: bool = True) -> dict:
+    """Time priors3d's fusion against Open3D's on the same frames and grid.
+
+    The demo room (a 5 m x 5 m room, 2.8 m walls, grid with 3 voxels of margin: 5.24 x 5.24 x 3.04 m)
+    is rendered once along ``num_frames`` poses; then each round integrates all frames into a fresh
+    volume with priors3d, Open3D's dense UniformTSDFVolume and Open3D's sparse VoxelBlockGrid, in
+    turn (alternating, so drifts in machine speed affect all alike). The best round of each is
+    reported as frames per second, with the ratios ours / Open3D.
+
+    Returns a JSON-serialisable dict of settings, frames per second, ratios and (with ``profile``) the
+    top operators of one priors3d run by self CPU time.
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from ..fusion import TSDFVolume
+    from ..geometry import intrinsics_from_fov
+    from ..synth.demo import demo_grid, demo_room, demo_trajectory
+    from ..synth.scanner import MeshScene
+
+    grid = demo_grid(voxel_size)
+    K = intrinsics_from_fov(width, height, 60.0)
+    scene = MeshScene([o.mesh for o in demo_room()])
+    poses = demo_trajectory(num_frames)
+    frames = [(scene.render(K, pose, width, height)["depth"], pose) for pose in tqdm(poses, desc="render", disable=not progress)]
+    makers = {
+        "priors3d": lambda: TSDFVolume(grid, trunc_voxels=3.0),
+        "open3d_uniform": lambda: Open3DUniformFusion(grid, trunc_voxels=3.0),
+        "open3d_block": lambda: Open3DBlockFusion(grid, trunc_voxels=3.0),
+    }
+    seconds = {name: [] for name in makers}
+    bar = tqdm(total=rounds * len(makers), desc="integrate", disable=not progress)
+    for _ in range(rounds):
+        for name, make in makers.items():
+            seconds[name].append(_time_integration(make(), frames, K))
+            bar.update()
+    bar.close()
+    fps = {name: num_frames / min(times) for name, times in seconds.items()}
+    result = {
+        "settings": {
+            "frames": num_frames, "image": [width, height], "voxel_size": voxel_size, "grid_shape": list(grid.shape),
+            "grid_voxels": grid.num_voxels, "uniform_voxels": makers["open3d_uniform"]().num_voxels, "rounds": rounds,
+            "torch_threads": torch.get_num_threads(),
+        },
+        "fps": fps,
+        "seconds_per_round": seconds,
+        "ratio_vs_open3d_uniform": fps["priors3d"] / fps["open3d_uniform"],
+        "ratio_vs_open3d_block": fps["priors3d"] / fps["open3d_block"],
+    }
+    if profile:
+        volume = TSDFVolume(grid)
+        with torch.profiler.profile() as prof:
+            _time_integration(volume, frames, K)
+        ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+        total = sum(e.self_cpu_time_total for e in ops)
+        result["profile"] = [
+            {"op": e.key, "share": e.self_cpu_time_total / total, "ms_per_frame": e.self_cpu_time_total / 1000 / num_frames}
+            for e in ops[:8]
+        ]
+    return result

@@ -1,0 +1,1 @@
+"""Data records and files. :mod:`.sample`: the committed sample in ``data_small/``."""

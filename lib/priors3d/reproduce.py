@@ -1,0 +1,226 @@
+"""The main job behind ``make reproduce``: run every pipeline step into a results folder.
+
+Steps (so far): execute each lesson notebook in full mode into ``results/notebooks/`` (recording
+the figures it measured), then the fusion benchmark. ``results/metrics.json`` gathers every measured
+figure and ``results/REPORT.md`` is rendered from it.
+
+Resumable: ``results/steps.json`` records, per finished step, a fingerprint of its inputs (the
+notebook or settings, the library's source, the mode). A later run skips a step whose fingerprint is
+unchanged and whose outputs are still there, and redoes the rest. Every file is written atomically,
+so an interrupted run leaves either a finished output or none.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from .io import atomic_write_text, read_json, write_json
+
+__all__ = ["reproduce", "render_report"]
+
+KERNEL = "priors3d"
+LIB_DIR = Path(__file__).resolve().parent
+REPO_DIR = LIB_DIR.parents[1]
+
+
+@dataclass
+class Step:
+    """One unit of the pipeline: ``run()`` writes ``outputs``; ``inputs`` fingerprint it."""
+
+    name: str
+    inputs: list
+    outputs: list[Path]
+    run: Callable[[], None]
+
+
+def _library_digest() -> str:
+    digest = hashlib.sha256()
+    for path in sorted(LIB_DIR.rglob("*.py")):
+        digest.update(str(path.relative_to(LIB_DIR)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _fingerprint(step: Step, library: str) -> str:
+    digest = hashlib.sha256(library.encode())
+    for item in step.inputs:
+        digest.update(item.read_bytes() if isinstance(item, Path) else json.dumps(item, sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+def _notebook_step(notebook: Path, out: Path, quick: bool) -> Step:
+    executed = out / "notebooks" / notebook.name
+    metrics = out / "metrics" / f"{notebook.stem}.json"
+
+    def run():
+        import papermill
+
+        executed.parent.mkdir(parents=True, exist_ok=True)
+        metrics.parent.mkdir(parents=True, exist_ok=True)
+        metrics.unlink(missing_ok=True)
+        partial = executed.with_name(f".{executed.name}.partial")
+        papermill.execute_notebook(
+            str(notebook), str(partial), kernel_name=KERNEL, cwd=str(notebook.parent), progress_bar=False,
+            parameters={"QUICK": quick, "METRICS_PATH": str(metrics.resolve())},
+        )
+        os.replace(partial, executed)
+        if not metrics.exists():
+            write_json(metrics, {})
+
+    return Step(f"notebook {notebook.stem}", [notebook, {"quick": quick}], [executed, metrics], run)
+
+
+def _bench_step(out: Path, quick: bool) -> Step:
+    result = out / "bench_fusion.json"
+    settings = dict(num_frames=20, rounds=1) if quick else dict(num_frames=100, rounds=3)
+
+    def run():
+        from .benchmark.fusion import run_fusion_benchmark
+
+        write_json(result, run_fusion_benchmark(profile=True, progress=False, **settings))
+
+    return Step("bench fusion", [settings], [result], run)
+
+
+def _steps(out: Path, quick: bool) -> list[Step]:
+    notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+    return [_notebook_step(nb, out, quick) for nb in notebooks] + [_bench_step(out, quick)]
+
+
+def _environment() -> dict:
+    import torch
+
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "device": "cuda" if torch.cuda.is_available() else "cpu",
+    }
+
+
+def reproduce(out: Path, quick: bool = False, force: bool = False) -> int:
+    """Run the pipeline into ``out``; returns 0 when every step succeeded, 1 otherwise."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "steps.json"
+    state = read_json(state_path, default={})
+    library = _library_digest()
+    failures = []
+    steps = _steps(out, quick)
+    bar = tqdm(steps, desc="reproduce", unit="step")
+    for step in bar:
+        bar.set_postfix_str(step.name)
+        fingerprint = _fingerprint(step, library)
+        done = state.get(step.name, {})
+        if not force and done.get("fingerprint") == fingerprint and all(p.exists() for p in step.outputs):
+            bar.write(f"skip  {step.name} (done, inputs unchanged)")
+            continue
+        start = time.perf_counter()
+        try:
+            step.run()
+        except Exception:
+            failures.append(step.name)
+            bar.write(f"FAIL  {step.name}\n{traceback.format_exc(limit=3)}")
+            state.pop(step.name, None)
+        else:
+            seconds = time.perf_counter() - start
+            state[step.name] = {"fingerprint": fingerprint, "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+            bar.write(f"done  {step.name} in {seconds:.0f} s")
+        write_json(state_path, state)
+    metrics = _collect_metrics(out, state, quick)
+    write_json(out / "metrics.json", metrics)
+    atomic_write_text(out / "REPORT.md", render_report(metrics))
+    print(f"wrote {out / 'metrics.json'} and {out / 'REPORT.md'}")
+    if failures:
+        print(f"failed steps: {', '.join(failures)}")
+        return 1
+    return 0
+
+
+def _collect_metrics(out: Path, state: dict, quick: bool) -> dict:
+    notebooks = {p.stem: read_json(p, default={}) for p in sorted((out / "metrics").glob("*.json"))}
+    return {
+        "mode": "quick" if quick else "full",
+        "environment": _environment(),
+        "steps": state,
+        "notebooks": notebooks,
+        "bench_fusion": read_json(out / "bench_fusion.json", default=None),
+    }
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, (list, dict)):
+        return f"`{json.dumps(value)}`"
+    return str(value)
+
+
+def _flatten(values: dict, prefix: str = "") -> list[tuple[str, object]]:
+    rows = []
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            rows += _flatten(value, f"{name}.")
+        else:
+            rows.append((name, value))
+    return rows
+
+
+def render_report(metrics: dict) -> str:
+    """``REPORT.md`` text from the metrics dict written by :func:`reproduce`."""
+    env = metrics["environment"]
+    lines = [
+        "# priors3d: reproduced results",
+        "",
+        f"Mode: **{metrics['mode']}**. Machine: {env['platform']}, {env['cpu_count']} CPU cores, "
+        f"Python {env['python']}, torch {env['torch']} ({env['torch_threads']} threads, {env['device']}).",
+        "",
+        "## Steps",
+        "",
+        "| step | seconds | finished |",
+        "| --- | ---: | --- |",
+    ]
+    lines += [f"| {name} | {s['seconds']} | {s['finished']} |" for name, s in metrics["steps"].items()]
+    bench = metrics.get("bench_fusion")
+    if bench:
+        s = bench["settings"]
+        lines += [
+            "",
+            "## TSDF fusion benchmark (`python -m priors3d bench fusion`)",
+            "",
+            f"Demo room, {s['frames']} frames of {s['image'][0]}x{s['image'][1]}, {s['voxel_size'] * 100:g} cm voxels, "
+            f"grid {s['grid_shape']} ({s['grid_voxels']:,} voxels), best of {s['rounds']} alternating rounds.",
+            "",
+            "| integrator | frames/s |",
+            "| --- | ---: |",
+        ]
+        lines += [f"| {name} | {fps:.1f} |" for name, fps in bench["fps"].items()]
+        lines += [
+            "",
+            f"Ratio ours / Open3D UniformTSDFVolume (dense, {s['uniform_voxels']:,} voxels): **{bench['ratio_vs_open3d_uniform']:.2f}**; "
+            f"ours / Open3D VoxelBlockGrid (sparse blocks near the surface): **{bench['ratio_vs_open3d_block']:.2f}**.",
+        ]
+        if bench.get("profile"):
+            lines += ["", "Where priors3d's time goes (top operators, self CPU time):", "", "| operator | share | ms/frame |", "| --- | ---: | ---: |"]
+            lines += [f"| {r['op']} | {r['share'] * 100:.1f} % | {r['ms_per_frame']:.2f} |" for r in bench["profile"]]
+    for notebook, values in metrics["notebooks"].items():
+        lines += ["", f"## Notebook {notebook}", ""]
+        rows = _flatten(values)
+        if rows:
+            lines += ["| figure | value |", "| --- | ---: |"] + [f"| {k} | {_fmt(v)} |" for k, v in rows]
+        else:
+            lines.append("(no figures recorded)")
+    return "\n".join(lines) + "\n"

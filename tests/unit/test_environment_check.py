@@ -1,0 +1,443 @@
+"""Tests of environment_check.py (the script at the repository root).
+
+One test runs the whole script in a subprocess against a fake checkout (a copy of requirements.txt
+and a small, valid data_small/), so it passes whether or not the real data_small/ exists yet. The
+others call single checks in this process, with temporary files or a replaced import function.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import shutil
+import struct
+import subprocess
+import sys
+import zlib
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPT = REPO / "environment_check.py"
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("environment_check", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["environment_check"] = module  # dataclasses look their module up here
+    spec.loader.exec_module(module)
+    return module
+
+
+ec = _load_script()
+
+ALL_CHECK_NAMES = ["python", "priors3d", "torch runtime", "open3d runtime", "pyvista render",
+                   "jupyter kernel", "jupyterlab clean start", "data_small"]
+
+
+# ----------------------------------------------------------------------------------- fixtures
+
+
+def write_sample(folder: Path, files: dict) -> Path:
+    """Write ``files`` (name -> bytes) under folder/data_small with a matching MANIFEST.json."""
+    data = folder / "data_small"
+    entries = {}
+    for name, content in files.items():
+        path = data / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(content)
+        entries[name] = {"sha256": hashlib.sha256(content).hexdigest(), "bytes": len(content)}
+    manifest = {"generated_by": "python -m priors3d make-sample --out data_small", "files": entries}
+    (data / "MANIFEST.json").write_text(json.dumps(manifest), encoding="utf-8")
+    return data
+
+
+@pytest.fixture
+def fake_repo(tmp_path):
+    """A checkout with the real requirements.txt and a valid two-file data_small/."""
+    shutil.copy(REPO / "requirements.txt", tmp_path / "requirements.txt")
+    write_sample(tmp_path, {"scan_000.npz": b"depth and colour" * 50, "meta/classes.json": b"{}"})
+    return tmp_path
+
+
+def write_png(path: Path, width: int, height: int, pixel) -> None:
+    """A minimal RGB PNG (filter 'Sub' on every row, to exercise the decoder) from pixel(x, y)."""
+    raw = bytearray()
+    for y in range(height):
+        raw.append(1)
+        previous = (0, 0, 0)
+        for x in range(width):
+            colour = pixel(x, y)
+            raw.extend((c - p) & 0xFF for c, p in zip(colour, previous))
+            previous = colour
+
+    def chunk(kind, body):
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(raw)))
+                     + chunk(b"IEND", b""))
+
+
+# --------------------------------------------------------------------------- the whole script
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """`python environment_check.py --json --repo FAKE` in this venv, run once for the module."""
+    root = tmp_path_factory.mktemp("checkout")
+    shutil.copy(REPO / "requirements.txt", root / "requirements.txt")
+    write_sample(root, {"scan_000.npz": b"\x00\x01" * 300})
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--json", "--repo", str(root)],
+                          capture_output=True, text=True, timeout=240)
+    return proc
+
+
+def test_full_run_is_clean_json_with_no_failures(full_run):
+    assert full_run.returncode == 0, full_run.stdout + full_run.stderr
+    report = json.loads(full_run.stdout)  # stdout holds the JSON document and nothing else
+    assert report["ok"] is True
+    names = [c["name"] for c in report["checks"]]
+    for name in ALL_CHECK_NAMES + ["package torch", "package open3d", "package scikit-image"]:
+        assert name in names
+    for check in report["checks"]:
+        assert set(check) == {"name", "status", "detail", "fix"}
+        assert check["status"] in ("OK", "WARN"), check
+        if check["status"] != "OK":
+            assert check["fix"], check
+    render = next(c for c in report["checks"] if c["name"] == "pyvista render")
+    assert render["status"] == "OK"
+    torch_info = next(c for c in report["checks"] if c["name"] == "torch runtime")
+    assert "threads" in torch_info["detail"]
+    assert "device cpu" in torch_info["detail"] or "device cuda" in torch_info["detail"]
+
+
+def test_table_lists_every_check_in_aligned_columns(full_run):
+    results = [ec.Result(**c) for c in json.loads(full_run.stdout)["checks"]]
+    results.append(ec.Result("data_small", "FAIL", "data_small/x.npz: missing", ec.FIX_DATA))
+    table = ec.format_table(results, width=120)
+    for result in results:
+        assert result.name in table
+    rows = [line for line in table.splitlines() if line.split("  ")[0].strip() in {r.name for r in results}]
+    assert len(rows) == len(results)
+    name_width = max(len(r.name) for r in results)
+    for line, result in zip(rows, results):
+        # every status starts in the same column, right after the widest name
+        assert line[name_width + 2:].startswith(result.status), line
+    assert "make-sample --out data_small" in table
+    assert "1 FAIL" in table and "NOT ready" in table
+
+
+def test_main_prints_table_with_check_names(fake_repo, monkeypatch, capsys):
+    monkeypatch.setattr(ec, "CHECKS", [ec.check_python, ec.check_lab_extensions, ec.check_data_small])
+    assert ec.main(["--repo", str(fake_repo)]) == 0
+    out = capsys.readouterr().out
+    for name in ("python", "jupyterlab clean start", "data_small"):
+        assert name in out
+    assert "0 FAIL" in out
+
+
+# ---------------------------------------------------------------------------- requirements
+
+
+def test_parse_requirements_strips_extras_comments_and_options(tmp_path):
+    path = tmp_path / "requirements.txt"
+    path.write_text("# pinned\n\n-r other.txt\n--index-url https://example.invalid\n"
+                    "pyvista[jupyter]==0.49.3\ntorch==2.13.0  # cpu build\n"
+                    "numpy>=1.26,<3 ; python_version >= '3.11'\nlocalpkg @ file:///tmp/x\n", encoding="utf-8")
+    parsed = [(r.name, r.specifier) for r in ec.parse_requirements(path)]
+    assert parsed == [("pyvista", "==0.49.3"), ("torch", "==2.13.0"), ("numpy", ">=1.26,<3"), ("localpkg", "")]
+
+
+def test_real_requirements_map_to_import_names():
+    names = {r.name: ec.import_name(r.name) for r in ec.parse_requirements(REPO / "requirements.txt")}
+    assert names["scikit-image"] == "skimage"
+    assert names["scikit-learn"] == "sklearn"
+    assert names["pyvista"] == "pyvista"  # the [jupyter] extra is gone
+    assert names["open3d"] == "open3d"
+
+
+@pytest.mark.parametrize("installed, specifier, expected", [
+    ("2.13.0+cpu", "==2.13.0", True),    # local label ignored
+    ("1.0", "==1.0.0", True),            # zero padding
+    ("2.4.6", "==2.4.5", False),
+    ("1.26.4", ">=1.26,<3", True),
+    ("3.0.0", ">=1.26,<3", False),
+    ("2.13.1", "==2.13.*", True),
+    ("1.4.2", "~=1.4", True),
+    ("2.0", "~=1.4", False),
+    ("2.0rc1", ">=1.0", None),           # not purely numeric: not judged
+])
+def test_version_satisfies(installed, specifier, expected):
+    assert ec.version_satisfies(installed, specifier) is expected
+
+
+def test_missing_requirement_fails_with_fix_and_exit_status_1(tmp_path, monkeypatch, capsys):
+    numpy_version = metadata.version("numpy")
+    (tmp_path / "requirements.txt").write_text(
+        f"numpy=={numpy_version}\nno-such-package-priors3d-test==1.0\n", encoding="utf-8")
+    results = ec.check_requirements(tmp_path)
+    assert [r.status for r in results] == ["OK", "FAIL"]
+    missing = results[1]
+    assert missing.name == "package no-such-package-priors3d-test"
+    assert "not installed" in missing.detail
+    assert "make setup" in missing.fix and "pip install -r requirements.txt" in missing.fix
+
+    monkeypatch.setattr(ec, "CHECKS", [ec.check_requirements])
+    assert ec.main(["--json", "--repo", str(tmp_path)]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["ok"] is False
+    assert [c["status"] for c in report["checks"]] == ["OK", "FAIL"]
+
+
+def test_other_version_warns_but_does_not_fail(tmp_path, monkeypatch, capsys):
+    (tmp_path / "requirements.txt").write_text("numpy==0.0.1\n", encoding="utf-8")
+    monkeypatch.setattr(ec, "CHECKS", [ec.check_requirements])
+    assert ec.main(["--json", "--repo", str(tmp_path)]) == 0
+    (check,) = json.loads(capsys.readouterr().out)["checks"]
+    assert check["status"] == "WARN"
+    assert metadata.version("numpy") in check["detail"] and "0.0.1" in check["detail"]
+    assert "pip install -r requirements.txt" in check["fix"]
+
+
+def test_installed_package_that_does_not_import_fails(tmp_path, monkeypatch):
+    (tmp_path / "requirements.txt").write_text(f"numpy=={metadata.version('numpy')}\n", encoding="utf-8")
+
+    def broken(name):
+        raise ImportError(f"{name}: undefined symbol in the compiled extension")
+
+    monkeypatch.setattr(ec, "_import_module", broken)
+    (result,) = ec.check_requirements(tmp_path)
+    assert result.status == "FAIL"
+    assert "import numpy" in result.detail and "undefined symbol" in result.detail
+    assert "make setup" in result.fix
+
+
+def test_missing_requirements_file_fails(tmp_path):
+    (result,) = ec.check_requirements(tmp_path)
+    assert result.status == "FAIL" and "requirements.txt" in result.detail and result.fix
+
+
+# ------------------------------------------------------------------------------ other checks
+
+
+def test_old_python_fails(monkeypatch, tmp_path):
+    monkeypatch.setattr(ec, "_python_version", lambda: (3, 10, 12))
+    result = ec.check_python(tmp_path)
+    assert result.status == "FAIL"
+    assert "3.10.12" in result.detail and "3.11" in result.detail
+    assert "make setup" in result.fix
+
+
+def test_python_warns_when_not_running_the_checkout_venv(tmp_path):
+    (tmp_path / ".venv").mkdir()
+    result = ec.check_python(tmp_path)
+    assert result.status == "WARN"
+    assert ".venv/bin/python environment_check.py" in result.fix
+
+
+def _fail_import_of(module_name, exc):
+    real = ec._import_module
+
+    def fake(name):
+        if name == module_name:
+            raise exc
+        return real(name)
+
+    return fake
+
+
+@pytest.mark.parametrize("error", [
+    ImportError("libusb-1.0.so.0: cannot open shared object file: No such file or directory"),
+    OSError("libusb-1.0.so.0: cannot open shared object file: No such file or directory"),
+])
+@pytest.mark.parametrize("root", [True, False])
+def test_open3d_libusb_failure_names_the_apt_get_fix(monkeypatch, tmp_path, error, root):
+    monkeypatch.setattr(ec, "_import_module", _fail_import_of("open3d", error))
+    monkeypatch.setattr(ec, "_is_root", lambda: root)
+    result = ec.check_open3d(tmp_path)
+    assert result.status == "FAIL"
+    assert "libusb" in result.detail
+    assert "apt-get install -y libusb-1.0-0" in result.fix
+    assert result.fix.startswith("sudo ") is (not root)
+
+    # the requirement line of open3d gets the same fix
+    (tmp_path / "requirements.txt").write_text("open3d\n", encoding="utf-8")
+    (line,) = ec.check_requirements(tmp_path)
+    if line.detail.startswith("not installed"):
+        pytest.skip("open3d is not installed here")
+    assert line.status == "FAIL" and "apt-get install -y libusb-1.0-0" in line.fix
+
+
+def test_open3d_other_import_error_points_to_setup(monkeypatch, tmp_path):
+    monkeypatch.setattr(ec, "_import_module", _fail_import_of("open3d", ImportError("No module named 'open3d'")))
+    result = ec.check_open3d(tmp_path)
+    assert result.status == "FAIL"
+    assert "apt-get" not in result.fix and "make setup" in result.fix
+
+
+def test_priors3d_import_failure_names_pip_install(monkeypatch, tmp_path):
+    monkeypatch.setattr(ec, "_import_module", _fail_import_of("priors3d", ModuleNotFoundError("No module named 'priors3d'")))
+    result = ec.check_priors3d(tmp_path)
+    assert result.status == "FAIL" and "pip install -e ." in result.fix
+
+
+def test_priors3d_imports_from_this_checkout():
+    assert ec.check_priors3d(REPO).status == "OK"
+
+
+def test_torch_failure_names_the_fix(monkeypatch, tmp_path):
+    monkeypatch.setattr(ec, "_import_module", _fail_import_of("torch", ImportError("libgomp.so.1: cannot open shared object file")))
+    result = ec.check_torch(tmp_path)
+    assert result.status == "FAIL" and "libgomp1" in result.fix
+
+
+def test_png_reader_tells_blank_from_drawn(tmp_path):
+    blank, drawn = tmp_path / "blank.png", tmp_path / "drawn.png"
+    write_png(blank, 40, 30, lambda x, y: (255, 255, 255))
+    write_png(drawn, 40, 30, lambda x, y: (200, 40, 30) if 10 <= x < 30 and 5 <= y < 25 else (255, 255, 255))
+    width, height, channels, rows = ec.read_png(drawn)
+    assert (width, height, channels) == (40, 30, 3)
+    assert rows[10][3 * 15:3 * 16] == bytes((200, 40, 30))  # the Sub filter was undone
+    assert ec.foreground_fraction(blank) == 0.0
+    assert ec.foreground_fraction(drawn) == pytest.approx(400 / 1200)
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    with pytest.raises(ValueError):
+        ec.read_png(tmp_path / "bad.png")
+
+
+def test_render_timeout_and_crash_become_failures_with_the_egl_fix(monkeypatch, tmp_path):
+    def hang(*args, **kwargs):
+        raise subprocess.TimeoutExpired(args[0], kwargs.get("timeout"))
+
+    monkeypatch.setattr(ec.subprocess, "run", hang)
+    result = ec.check_render(tmp_path, timeout=5)
+    assert result.status == "FAIL" and "5 s" in result.detail and "libegl1" in result.fix
+
+    def crash(*args, **kwargs):
+        return subprocess.CompletedProcess(args[0], -11, "", "Segmentation fault in libGL\n")
+
+    monkeypatch.setattr(ec.subprocess, "run", crash)
+    result = ec.check_render(tmp_path)
+    assert result.status == "FAIL" and "signal 11" in result.detail and "libegl1" in result.fix
+
+
+def test_render_blank_png_fails(monkeypatch, tmp_path):
+    def blank_render(cmd, **kwargs):
+        write_png(Path(cmd[-1]), 16, 12, lambda x, y: (255, 255, 255))
+        return subprocess.CompletedProcess(cmd, 0, '{"window": "vtkEGLRenderWindow"}\n', "")
+
+    monkeypatch.setattr(ec.subprocess, "run", blank_render)
+    result = ec.check_render(tmp_path)
+    assert result.status == "FAIL" and "blank" in result.detail and "libegl1" in result.fix
+
+
+def test_render_environment_selects_egl_without_a_display():
+    assert ec.render_environment({})["VTK_DEFAULT_OPENGL_WINDOW"] == "vtkEGLRenderWindow"
+    assert "VTK_DEFAULT_OPENGL_WINDOW" not in ec.render_environment({"DISPLAY": ":0"})
+    chosen = {"VTK_DEFAULT_OPENGL_WINDOW": "vtkOSOpenGLRenderWindow"}
+    assert ec.render_environment(chosen)["VTK_DEFAULT_OPENGL_WINDOW"] == "vtkOSOpenGLRenderWindow"
+
+
+def test_missing_kernel_fails_with_ipykernel_fix(monkeypatch, tmp_path):
+    monkeypatch.setattr(ec, "_find_kernel_specs", lambda: {"python3": str(tmp_path)})
+    result = ec.check_kernel(tmp_path)
+    assert result.status == "FAIL" and "priors3d" in result.detail
+    assert "make setup" in result.fix and "ipykernel install --sys-prefix --name priors3d" in result.fix
+
+
+def test_kernel_found(monkeypatch, tmp_path):
+    (tmp_path / "kernel.json").write_text(json.dumps({"argv": [sys.executable, "-m", "ipykernel_launcher"]}))
+    monkeypatch.setattr(ec, "_find_kernel_specs", lambda: {"priors3d": str(tmp_path)})
+    assert ec.check_kernel(tmp_path).status == "OK"
+
+
+def test_dash_lab_extension_warns(monkeypatch, tmp_path):
+    monkeypatch.setattr(sys, "prefix", str(tmp_path))
+    assert ec.check_lab_extensions(tmp_path).status == "OK"
+    folder = tmp_path / "share" / "jupyter" / "lab" / "extensions"
+    folder.mkdir(parents=True)
+    (folder / "dash-jupyterlab-0.4.3.tgz").write_bytes(b"archive")
+    result = ec.check_lab_extensions(tmp_path)
+    assert result.status == "WARN"
+    assert "dash-jupyterlab-0.4.3.tgz" in result.detail and "make setup" in result.fix
+
+
+# ------------------------------------------------------------------------------- data_small
+
+
+def test_intact_sample_is_ok(fake_repo):
+    result = ec.check_data_small(fake_repo)
+    assert result.status == "OK", result
+    assert "2 files" in result.detail
+
+
+def _assert_data_fail(result, *words):
+    assert result.status == "FAIL"
+    for word in words:
+        assert word in result.detail, result.detail
+    assert "python -m priors3d make-sample --out data_small" in result.fix
+    assert "git checkout data_small" in result.fix
+
+
+def test_wrong_checksum_fails_naming_the_file(fake_repo):
+    path = fake_repo / "data_small" / "scan_000.npz"
+    content = bytearray(path.read_bytes())
+    content[0] ^= 0xFF  # same size, different bytes
+    path.write_bytes(bytes(content))
+    _assert_data_fail(ec.check_data_small(fake_repo), "scan_000.npz", "checksum")
+
+
+def test_wrong_size_fails_naming_the_file(fake_repo):
+    (fake_repo / "data_small" / "meta" / "classes.json").write_bytes(b"{ }")
+    _assert_data_fail(ec.check_data_small(fake_repo), "meta/classes.json", "size")
+
+
+def test_missing_file_fails_naming_the_file(fake_repo):
+    (fake_repo / "data_small" / "scan_000.npz").unlink()
+    _assert_data_fail(ec.check_data_small(fake_repo), "scan_000.npz", "missing")
+
+
+@pytest.mark.parametrize("text", ["{not json", "[]", '{"files": []}', '{"files": {"a.npz": {"sha256": 1}}}'])
+def test_corrupt_manifest_fails_naming_the_manifest(fake_repo, text):
+    (fake_repo / "data_small" / "MANIFEST.json").write_text(text, encoding="utf-8")
+    result = ec.check_data_small(fake_repo)
+    assert result.status == "FAIL"
+    assert "MANIFEST.json" in result.detail or "a.npz" in result.detail
+    assert "corrupt" in result.detail
+
+
+def test_missing_manifest_fails(tmp_path):
+    _assert_data_fail(ec.check_data_small(tmp_path), "MANIFEST.json", "missing")
+
+
+def test_manifest_path_outside_the_sample_fails(fake_repo):
+    (fake_repo / "secret.txt").write_bytes(b"x")
+    manifest = {"files": {"../secret.txt": {"sha256": hashlib.sha256(b"x").hexdigest(), "bytes": 1}}}
+    (fake_repo / "data_small" / "MANIFEST.json").write_text(json.dumps(manifest), encoding="utf-8")
+    _assert_data_fail(ec.check_data_small(fake_repo), "../secret.txt", "outside")
+
+
+# ------------------------------------------------------------------------------------- main
+
+
+def test_crashing_check_becomes_a_failure_and_json_stays_clean(tmp_path, monkeypatch, capsys):
+    def noisy_and_broken(repo):
+        print("chatter from an imported package")
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(ec, "CHECKS", [noisy_and_broken, ec.check_lab_extensions])
+    assert ec.main(["--json", "--repo", str(tmp_path)]) == 1
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)  # the chatter went to stderr, not into the JSON
+    assert "chatter" in captured.err
+    first = report["checks"][0]
+    assert first["status"] == "FAIL" and "RuntimeError: boom" in first["detail"] and first["fix"]
+    assert report["checks"][1]["status"] == "OK"
+
+
+def test_bad_repo_is_a_usage_error(tmp_path):
+    assert ec.main(["--repo", str(tmp_path / "nowhere")]) == 2
