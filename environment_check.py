@@ -49,12 +49,10 @@ import json
 import os
 import re
 import shutil
-import struct
 import subprocess
 import sys
 import tempfile
 import textwrap
-import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -381,8 +379,8 @@ def check_open3d(repo: Path) -> Result:
     return Result("open3d runtime", OK, f"open3d {getattr(o3d, '__version__', '?')}, point cloud ops work")
 
 
-# The child process of the render check. It prints one JSON line: the render window class and the
-# OpenGL renderer VTK got.
+# The child process of the render check. It prints one JSON line: the render window class, the
+# OpenGL renderer VTK got, and the share of pixels of the PNG (read back) that are not background.
 _RENDER_SCRIPT = r"""
 import json, sys
 import pyvista as pv
@@ -390,6 +388,10 @@ plotter = pv.Plotter(off_screen=True, window_size=[160, 120])
 plotter.set_background("white")
 plotter.add_mesh(pv.Sphere(radius=1.0), color="tomato")
 plotter.screenshot(sys.argv[1])
+import numpy as np
+from PIL import Image
+image = np.asarray(Image.open(sys.argv[1]).convert("RGB"))
+drawn = float((image != image[0, 0]).any(-1).mean())  # share of pixels unlike the background
 window = plotter.ren_win.GetClassName()
 renderer = ""
 try:
@@ -399,7 +401,7 @@ try:
 except Exception:
     pass
 plotter.close()
-print(json.dumps({"window": window, "renderer": renderer, "pyvista": pv.__version__}))
+print(json.dumps({"window": window, "renderer": renderer, "pyvista": pv.__version__, "drawn": drawn}))
 """
 
 
@@ -409,75 +411,6 @@ def render_environment(environ=None) -> dict:
     if not env.get("DISPLAY") and "VTK_DEFAULT_OPENGL_WINDOW" not in env:
         env["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkEGLRenderWindow"
     return env
-
-
-def read_png(path: Path):
-    """Decode an 8-bit, non-interlaced PNG with the standard library.
-
-    Returns ``(width, height, channels, rows)``: ``rows`` is a list of ``height`` bytes objects of
-    ``width * channels`` bytes each (palette images give one channel: the palette index).
-    Raises ValueError for anything else (other bit depths, interlacing, a damaged file).
-    """
-    data = Path(path).read_bytes()
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise ValueError("not a PNG file")
-    offset, header, idat = 8, None, []
-    while offset + 8 <= len(data):
-        length, kind = struct.unpack(">I4s", data[offset:offset + 8])
-        chunk = data[offset + 8:offset + 8 + length]
-        offset += 12 + length
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", chunk)
-        elif kind == b"IDAT":
-            idat.append(chunk)
-        elif kind == b"IEND":
-            break
-    if header is None or not idat:
-        raise ValueError("PNG has no header or no image data")
-    width, height, depth, colour, _compression, _filter, interlace = header
-    channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(colour)
-    if depth != 8 or interlace != 0 or channels is None:
-        raise ValueError(f"unsupported PNG (bit depth {depth}, colour type {colour}, interlace {interlace})")
-    raw = zlib.decompress(b"".join(idat))
-    stride = width * channels
-    if len(raw) != height * (stride + 1):
-        raise ValueError("PNG image data has the wrong size")
-    rows, previous = [], bytearray(stride)
-    for y in range(height):
-        start = y * (stride + 1)
-        kind, line = raw[start], bytearray(raw[start + 1:start + 1 + stride])
-        for i in range(stride):
-            left = line[i - channels] if i >= channels else 0
-            up = previous[i]
-            upper_left = previous[i - channels] if i >= channels else 0
-            if kind == 1:
-                line[i] = (line[i] + left) & 0xFF
-            elif kind == 2:
-                line[i] = (line[i] + up) & 0xFF
-            elif kind == 3:
-                line[i] = (line[i] + ((left + up) >> 1)) & 0xFF
-            elif kind == 4:
-                p = left + up - upper_left
-                pa, pb, pc = abs(p - left), abs(p - up), abs(p - upper_left)
-                predictor = left if pa <= pb and pa <= pc else (up if pb <= pc else upper_left)
-                line[i] = (line[i] + predictor) & 0xFF
-            elif kind != 0:
-                raise ValueError(f"unknown PNG filter {kind}")
-        rows.append(bytes(line))
-        previous = line
-    return width, height, channels, rows
-
-
-def foreground_fraction(path: Path) -> float:
-    """The fraction of pixels of a PNG whose colour differs from its top-left (background) pixel."""
-    width, height, channels, rows = read_png(path)
-    background = rows[0][:channels]
-    different = 0
-    for row in rows:
-        for x in range(0, width * channels, channels):
-            if row[x:x + channels] != background:
-                different += 1
-    return different / float(width * height)
 
 
 def check_render(repo: Path, timeout: float = RENDER_TIMEOUT_S) -> Result:
@@ -504,16 +437,15 @@ def check_render(repo: Path, timeout: float = RENDER_TIMEOUT_S) -> Result:
             return Result(name, FAIL, f"render process failed ({how}): {why[:200]}", fix)
         if not png.is_file() or png.stat().st_size == 0:
             return Result(name, FAIL, "the render process wrote no PNG", FIX_RENDER)
-        try:
-            fraction = foreground_fraction(png)
-        except (ValueError, zlib.error, struct.error) as exc:
-            return Result(name, FAIL, f"the rendered PNG cannot be read: {exc}", FIX_RENDER)
+        info = {}
+        with contextlib.suppress(ValueError, IndexError):
+            info = json.loads((proc.stdout or "").strip().splitlines()[-1])
+        fraction = info.get("drawn")
+        if not isinstance(fraction, (int, float)):
+            return Result(name, FAIL, "the render process did not report what it drew", FIX_RENDER)
         if fraction < 0.01:
             return Result(name, FAIL, f"the rendered PNG is blank ({fraction:.1%} of pixels differ from "
                           "the background)", FIX_RENDER)
-    info = {}
-    with contextlib.suppress(ValueError, IndexError):
-        info = json.loads((proc.stdout or "").strip().splitlines()[-1])
     window = info.get("window", "?").replace("vtk", "").replace("RenderWindow", "") or "?"
     renderer = info.get("renderer") or "unknown renderer"
     return Result(name, OK, f"sphere rendered off-screen ({window}, {renderer}; {fraction:.0%} of pixels "

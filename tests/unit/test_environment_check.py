@@ -11,10 +11,8 @@ import hashlib
 import importlib.util
 import json
 import shutil
-import struct
 import subprocess
 import sys
-import zlib
 from importlib import metadata
 from pathlib import Path
 
@@ -61,28 +59,6 @@ def fake_repo(tmp_path):
     shutil.copy(REPO / "requirements.txt", tmp_path / "requirements.txt")
     write_sample(tmp_path, {"scan_000.npz": b"depth and colour" * 50, "meta/classes.json": b"{}"})
     return tmp_path
-
-
-def write_png(path: Path, width: int, height: int, pixel) -> None:
-    """A minimal RGB PNG (filter 'Sub' on every row, to exercise the decoder) from pixel(x, y)."""
-    raw = bytearray()
-    for y in range(height):
-        raw.append(1)
-        previous = (0, 0, 0)
-        for x in range(width):
-            colour = pixel(x, y)
-            raw.extend((c - p) & 0xFF for c, p in zip(colour, previous))
-            previous = colour
-
-    def chunk(kind, body):
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(raw)))
-                     + chunk(b"IEND", b""))
-
-
-# --------------------------------------------------------------------------- the whole script
 
 
 @pytest.fixture(scope="module")
@@ -295,20 +271,6 @@ def test_torch_failure_names_the_fix(monkeypatch, tmp_path):
     assert result.status == "FAIL" and "libgomp1" in result.fix
 
 
-def test_png_reader_tells_blank_from_drawn(tmp_path):
-    blank, drawn = tmp_path / "blank.png", tmp_path / "drawn.png"
-    write_png(blank, 40, 30, lambda x, y: (255, 255, 255))
-    write_png(drawn, 40, 30, lambda x, y: (200, 40, 30) if 10 <= x < 30 and 5 <= y < 25 else (255, 255, 255))
-    width, height, channels, rows = ec.read_png(drawn)
-    assert (width, height, channels) == (40, 30, 3)
-    assert rows[10][3 * 15:3 * 16] == bytes((200, 40, 30))  # the Sub filter was undone
-    assert ec.foreground_fraction(blank) == 0.0
-    assert ec.foreground_fraction(drawn) == pytest.approx(400 / 1200)
-    (tmp_path / "bad.png").write_bytes(b"not an image")
-    with pytest.raises(ValueError):
-        ec.read_png(tmp_path / "bad.png")
-
-
 def test_render_timeout_and_crash_become_failures_with_the_egl_fix(monkeypatch, tmp_path):
     def hang(*args, **kwargs):
         raise subprocess.TimeoutExpired(args[0], kwargs.get("timeout"))
@@ -327,8 +289,8 @@ def test_render_timeout_and_crash_become_failures_with_the_egl_fix(monkeypatch, 
 
 def test_render_blank_png_fails(monkeypatch, tmp_path):
     def blank_render(cmd, **kwargs):
-        write_png(Path(cmd[-1]), 16, 12, lambda x, y: (255, 255, 255))
-        return subprocess.CompletedProcess(cmd, 0, '{"window": "vtkEGLRenderWindow"}\n', "")
+        Path(cmd[-1]).write_bytes(b"png")
+        return subprocess.CompletedProcess(cmd, 0, '{"window": "vtkEGLRenderWindow", "drawn": 0.0}\n', "")
 
     monkeypatch.setattr(ec.subprocess, "run", blank_render)
     result = ec.check_render(tmp_path)
