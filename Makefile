@@ -32,6 +32,10 @@ $(STAMP): requirements.txt pyproject.toml
 	@# open3d brings dash, whose old-style JupyterLab extension makes JupyterLab ask for a
 	@# rebuild at every start; the extension is unused here, so its source archive is removed.
 	rm -f $(VENV)/share/jupyter/lab/extensions/dash-jupyterlab*.tgz
+	@# No "get notified about Jupyter news?" prompt at a learner's first start (and no web request).
+	mkdir -p $(VENV)/share/jupyter/lab/settings
+	printf '%s\n' '{"@jupyterlab/apputils-extension:notification": {"fetchNews": "false", "checkForUpdates": false}}' \
+	  > $(VENV)/share/jupyter/lab/settings/overrides.json
 	@touch $(STAMP)
 
 kernel: $(STAMP)
