@@ -1,27 +1,394 @@
-"""Conversions between 3D representations: point clouds, occupancy grids, SDF/TSDF grids and meshes.
+"""Conversions between 3D representations: point clouds, occupancy grids, SDF/TSDF grids, meshes and
+a small implicit (neural) signed distance function.
+
+The dissertation's Section 2.1 introduces these representations: point clouds (2.1.1), voxel grids
+holding occupancy or (truncated) signed distances (2.1.2), meshes (2.1.3) and implicit neural
+representations such as DeepSDF (2.1.4). This module converts between them:
+
+=====================  =========================================  ==========================
+from                   to                                         function
+=====================  =========================================  ==========================
+mesh                   point cloud (points, colours, normals)     :func:`sample_surface`
+point cloud + normals  mesh (screened Poisson)                    :func:`points_to_mesh`
+point cloud            occupancy grid                             :func:`points_to_occupancy`
+watertight mesh        solid occupancy grid                       :func:`mesh_to_occupancy`
+watertight mesh        SDF at points / on a grid (metres)         :func:`signed_distance`, :func:`mesh_to_sdf`
+SDF (metres)           TSDF (voxel units, clamped)                :func:`sdf_to_tsdf`
+SDF / TSDF grid        mesh (marching cubes)                      :func:`marching_cubes`
+watertight mesh        implicit SDF (an MLP)                      :func:`fit_implicit_sdf`
+implicit SDF           SDF grid / mesh                            :func:`implicit_to_sdf`, :func:`implicit_to_mesh`
+=====================  =========================================  ==========================
 
 Volumes are numpy arrays or torch tensors indexed [x, y, z] on a :class:`~priors3d.geometry.VoxelGrid`;
 value (i, j, k) belongs to the voxel centre ``origin + (idx + 0.5) * voxel_size``. Signed distances are
-positive outside (in front of) a surface and negative inside; TSDFs are in voxel units (Section 2.1.2).
+positive outside (in front of) a surface and negative inside; SDFs are in metres, TSDFs are in voxel
+units (Section 2.1.2; the truncation of 3 voxels of Sections 3.4 and 4.5.1).
+
+Signed distances and solid occupancy come from open3d's ray-casting scene: distances to the nearest
+triangle, and inside/outside from the parity of ray crossings, decided for each connected part of the
+mesh separately (so parts may touch or overlap; the solid is their union). The mesh must therefore be
+*watertight*: closed, every edge shared by exactly two triangles, or its inside is not defined. The
+functions check ``trimesh.Trimesh.is_watertight`` and raise a ValueError otherwise.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import numpy as np
+import open3d as o3d
+import torch
 import trimesh
 from skimage import measure
+from tqdm.auto import trange
 
 from .geometry import VoxelGrid
 
-__all__ = ["marching_cubes"]
+__all__ = [
+    "points_to_occupancy",
+    "signed_distance",
+    "mesh_to_sdf",
+    "mesh_to_occupancy",
+    "sdf_to_tsdf",
+    "sample_surface",
+    "points_to_mesh",
+    "marching_cubes",
+    "ImplicitSDF",
+    "fit_implicit_sdf",
+    "implicit_to_sdf",
+    "implicit_to_mesh",
+]
+
+# Rays cast per query point to decide inside/outside (majority vote). One ray can be fooled when it
+# grazes an edge or a vertex exactly, which happens on axis-aligned meshes sampled on regular grids.
+_SIGN_RAYS = 3
 
 
+# --- input checks -------------------------------------------------------------------------------
 def _to_numpy(volume, name: str) -> np.ndarray:
     if hasattr(volume, "detach"):
         volume = volume.detach().cpu().numpy()
     return np.asarray(volume)
 
 
+def _check_grid(grid, name: str = "grid") -> VoxelGrid:
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"{name} must be a priors3d.geometry.VoxelGrid, got {type(grid).__name__}")
+    return grid
+
+
+def _check_points(points, name: str = "points") -> np.ndarray:
+    """(N, 3) numpy or torch -> (N, 3) float64 numpy; raises naming ``name``."""
+    if isinstance(points, trimesh.Trimesh):
+        raise TypeError(f"{name} must be an (N, 3) array of points, got a trimesh.Trimesh (use its .vertices or sample_surface)")
+    arr = _to_numpy(points, name)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.number):
+        raise TypeError(f"{name} must be a numeric (N, 3) array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    return arr.astype(np.float64, copy=False)
+
+
+def _check_mesh(mesh, name: str = "mesh", watertight: bool = False) -> trimesh.Trimesh:
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TypeError(f"{name} must be a trimesh.Trimesh, got {type(mesh).__name__}")
+    if len(mesh.faces) == 0:
+        raise ValueError(f"{name} has no triangles (got {len(mesh.vertices)} vertices and 0 faces)")
+    if watertight and not mesh.is_watertight:
+        raise ValueError(
+            f"{name} is not watertight (is_watertight=False: some edges do not belong to exactly two triangles), "
+            "so its inside is undefined and signed distance or solid occupancy cannot be computed. Merge duplicated "
+            "vertices (mesh.merge_vertices()), fill holes (trimesh.repair.fill_holes) or use a closed mesh"
+        )
+    return mesh
+
+
+def _check_positive(value, name: str, unit: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number ({unit}), got {type(value).__name__} {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value!r} must be a positive, finite number ({unit})")
+    return float(value)
+
+
+def _check_count(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    if value < 1:
+        raise ValueError(f"{name}={value!r} must be at least 1")
+    return int(value)
+
+
+def _raycasting_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+    )
+    return scene
+
+
+def _inside(mesh: trimesh.Trimesh, pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: the point lies inside at least one closed part of the (watertight) mesh.
+
+    Parts are the connected components of the face adjacency. Testing each part on its own, by ray
+    parity, keeps the sign right where parts touch or overlap (two coincident faces would otherwise
+    spoil the count); only points in a part's bounding box are cast against it.
+    """
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    parts = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(faces)), min_len=1)
+    inside = np.zeros(len(pts), dtype=bool)
+    for part in parts:
+        part_faces = faces[part]
+        used = np.unique(part_faces)
+        lower, upper = vertices[used].min(0), vertices[used].max(0)
+        candidates = np.flatnonzero((pts >= lower).all(1) & (pts <= upper).all(1) & ~inside)
+        if len(candidates) == 0:
+            continue
+        remap = np.full(len(vertices), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        scene = _raycasting_scene(vertices[used], remap[part_faces])
+        query = o3d.core.Tensor(np.ascontiguousarray(pts[candidates], dtype=np.float32))
+        inside[candidates] = scene.compute_occupancy(query, nsamples=_SIGN_RAYS).numpy() > 0.5
+    return inside
+
+
+# --- points -> voxels ----------------------------------------------------------------------------
+def points_to_occupancy(points, grid: VoxelGrid) -> np.ndarray:
+    """Mark every voxel that contains at least one point (an occupancy grid, Section 2.1.2).
+
+    A point p lies in voxel ``floor((p - origin) / voxel_size)``. Points outside the grid, and rows
+    with NaN or infinite coordinates, are ignored.
+
+    Args:
+        points: (N, 3) world points in metres, numpy or torch, any real dtype (N may be 0).
+        grid: the voxel grid.
+    Returns:
+        (X, Y, Z) bool numpy array on ``grid``: True = occupied, False = free or unknown.
+    """
+    grid = _check_grid(grid)
+    pts = _check_points(points)
+    occupancy = np.zeros(grid.shape, dtype=bool)
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts):
+        idx = grid.voxel_index(pts)
+        idx = idx[grid.contains_index(idx)]
+        occupancy[tuple(idx.T)] = True
+    return occupancy
+
+
+# --- meshes -> signed distance and solid occupancy -------------------------------------------------
+def signed_distance(mesh: trimesh.Trimesh, points) -> np.ndarray:
+    """Signed distance from points to a watertight mesh (Section 2.1.2), in metres.
+
+    The magnitude is the Euclidean distance to the nearest triangle; the sign is negative inside the
+    solid and positive outside. Inside/outside is decided per closed part of the mesh (a connected
+    component) by casting rays and counting surface crossings (odd = inside, a majority vote over 3
+    rays); a point is inside when it is inside any part, so meshes made of touching or overlapping
+    closed parts (like the furniture of :mod:`priors3d.synth.demo`) are treated as their union.
+    Outside the union the distance is exact; inside touching or overlapping parts it is the distance
+    to the nearest face of any part, which can be smaller than the true distance to the union's
+    boundary (the sign is still right). A cavity modelled as a separate inner shell counts as inside.
+
+    Args:
+        mesh: a watertight trimesh.Trimesh in metres (see the module docstring).
+        points: (N, 3) query points in metres, numpy or torch.
+    Returns:
+        (N,) float32 numpy array of signed distances in metres.
+    Raises:
+        ValueError: the mesh is not watertight (trimesh's ``is_watertight``), or points is not (N, 3).
+    """
+    mesh = _check_mesh(mesh, watertight=True)
+    pts = _check_points(points)
+    if len(pts) == 0:
+        return np.zeros(0, dtype=np.float32)
+    query = o3d.core.Tensor(np.ascontiguousarray(pts, dtype=np.float32))
+    distance = _raycasting_scene(mesh.vertices, mesh.faces).compute_distance(query).numpy().astype(np.float32)
+    return np.where(_inside(mesh, pts), -distance, distance)
+
+
+def mesh_to_sdf(mesh: trimesh.Trimesh, grid: VoxelGrid) -> np.ndarray:
+    """Signed distance of a watertight mesh sampled at every voxel centre of ``grid`` (Section 2.1.2).
+
+    Args:
+        mesh: a watertight trimesh.Trimesh in metres (see the module docstring).
+        grid: the voxel grid; values belong to the voxel centres ``grid.centers()``.
+    Returns:
+        (X, Y, Z) float32 numpy array, metres, positive outside and negative inside the mesh.
+    Raises:
+        ValueError: the mesh is not watertight (trimesh's ``is_watertight``).
+    """
+    grid = _check_grid(grid)
+    mesh = _check_mesh(mesh, watertight=True)
+    return signed_distance(mesh, grid.centers().reshape(-1, 3)).reshape(grid.shape)
+
+
+def mesh_to_occupancy(mesh: trimesh.Trimesh, grid: VoxelGrid) -> np.ndarray:
+    """Solid occupancy of a watertight mesh: True where the voxel centre lies inside the mesh.
+
+    Unlike :func:`points_to_occupancy` of surface samples (a hollow shell), the interior is filled. A
+    voxel that the surface crosses but whose centre is outside stays False, so thin parts narrower than
+    a voxel may vanish; ``mesh_to_occupancy(...) | points_to_occupancy(sample_surface(...)[0], grid)``
+    keeps them. Uses the inside test of :func:`signed_distance`, so it equals ``mesh_to_sdf(mesh, grid) < 0``
+    except at centres lying exactly on a face (distance 0). A mesh of several closed parts gives the
+    union of their solids.
+
+    Args:
+        mesh: a watertight trimesh.Trimesh in metres (see the module docstring).
+        grid: the voxel grid.
+    Returns:
+        (X, Y, Z) bool numpy array on ``grid``.
+    Raises:
+        ValueError: the mesh is not watertight (trimesh's ``is_watertight``).
+    """
+    grid = _check_grid(grid)
+    mesh = _check_mesh(mesh, watertight=True)
+    return _inside(mesh, grid.centers().reshape(-1, 3)).reshape(grid.shape)
+
+
+# --- SDF -> TSDF ---------------------------------------------------------------------------------
+def sdf_to_tsdf(sdf_metres, voxel_size: float, trunc_voxels: float = 3.0):
+    """Truncated signed distance in voxel units: ``clip(sdf / voxel_size, -trunc, +trunc)``.
+
+    The project's TSDF convention (Section 2.1.2; a truncation of 3 voxels as in Sections 3.4 and
+    4.5.1): distances are divided by the voxel size, so a value of 1 means "one voxel in front of the
+    surface", and everything farther than ``trunc_voxels`` from the surface is clamped to ±trunc. The
+    sign is kept: positive outside / in front, negative inside / behind. NaN stays NaN.
+
+    Args:
+        sdf_metres: signed distances in metres; a numpy array (any shape, float or int), a Python
+            number, or a torch tensor (any shape, any device).
+        voxel_size: voxel edge length in metres, > 0.
+        trunc_voxels: truncation in voxels, > 0.
+    Returns:
+        float32 of the same shape: a numpy array for numpy / number input, a torch tensor on the
+        input's device for torch input.
+    """
+    voxel_size = _check_positive(voxel_size, "voxel_size", "metres")
+    trunc = _check_positive(trunc_voxels, "trunc_voxels", "voxels")
+    if isinstance(sdf_metres, torch.Tensor):
+        if sdf_metres.dtype == torch.bool or sdf_metres.is_complex():
+            raise TypeError(f"sdf_metres must hold real signed distances in metres, got a tensor of dtype {sdf_metres.dtype}")
+        return (sdf_metres.to(torch.float32) / voxel_size).clamp(-trunc, trunc)
+    sdf = np.asarray(sdf_metres)
+    if sdf.dtype == bool or not (np.issubdtype(sdf.dtype, np.floating) or np.issubdtype(sdf.dtype, np.integer)):
+        raise TypeError(f"sdf_metres must hold real signed distances in metres, got dtype {sdf.dtype}"
+                        + (" (an occupancy grid? convert it to distances first)" if sdf.dtype == bool else ""))
+    return np.clip(sdf.astype(np.float64) / voxel_size, -trunc, trunc).astype(np.float32)
+
+
+# --- mesh <-> points -----------------------------------------------------------------------------
+def sample_surface(mesh: trimesh.Trimesh, num_points: int, seed: int = 0, return_faces: bool = False):
+    """Sample a coloured, oriented point cloud uniformly over a mesh's surface (Sections 2.1.1, 2.1.3).
+
+    Each point first picks a triangle with probability proportional to its area, then a uniform
+    position inside it: with ``u, v ~ U(0, 1)`` and ``s = sqrt(u)`` the barycentric weights
+    ``(1 - s, s (1 - v), s v)`` cover the triangle with constant density.
+
+    Colours: vertex colours are interpolated with the same barycentric weights; face colours are
+    copied; a mesh without colours gives mid grey (128, 128, 128). Normals are the triangles' unit
+    normals (outward for a consistently wound closed mesh).
+
+    Args:
+        mesh: a trimesh.Trimesh with at least one triangle of positive area.
+        num_points: N >= 1.
+        seed: seed of the numpy generator (same seed, same points).
+        return_faces: also return the (N,) int64 index of each point's triangle.
+    Returns:
+        points (N, 3) float64 metres, colors (N, 3) uint8 RGB, normals (N, 3) float64 unit vectors
+        [, faces (N,) int64].
+    """
+    mesh = _check_mesh(mesh)
+    num_points = _check_count(num_points, "num_points")
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    total = areas.sum()
+    if not (np.isfinite(total) and total > 0):
+        raise ValueError(f"mesh has total surface area {total!r}; need a positive area to sample from")
+    rng = np.random.default_rng(seed)
+    faces = rng.choice(len(areas), size=num_points, p=areas / total)
+    u, v = rng.random((2, num_points))
+    s = np.sqrt(u)
+    bary = np.stack([1.0 - s, s * (1.0 - v), s * v], 1)  # (N, 3)
+    corners = np.asarray(mesh.vertices, dtype=np.float64)[mesh.faces[faces]]  # (N, 3 corners, 3 xyz)
+    points = np.einsum("nc,ncd->nd", bary, corners)
+    kind = mesh.visual.kind
+    if kind == "vertex":
+        rgb = np.asarray(mesh.visual.vertex_colors[:, :3], dtype=np.float64)[mesh.faces[faces]]
+        colors = np.clip(np.rint(np.einsum("nc,ncd->nd", bary, rgb)), 0, 255).astype(np.uint8)
+    elif kind == "face":
+        colors = np.asarray(mesh.visual.face_colors[faces, :3], dtype=np.uint8)
+    else:
+        colors = np.full((num_points, 3), 128, dtype=np.uint8)
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)[faces]
+    if return_faces:
+        return points, colors, normals, faces.astype(np.int64)
+    return points, colors, normals
+
+
+def points_to_mesh(points, normals, colors=None, depth: int = 7, density_trim: float | None = 1.0) -> trimesh.Trimesh:
+    """Reconstruct a mesh from an oriented point cloud by screened Poisson reconstruction (Section 2.1.3).
+
+    Uses open3d's screened Poisson surface reconstruction (Kazhdan and Hoppe 2013) on an octree of
+    at most ``2**depth`` cells per side, single-threaded so that the result is reproducible. Poisson
+    always returns a closed surface and so invents surface where there were no points (e.g. behind a
+    single-view scan). Those vertices have a low *density* (open3d's measure, on a logarithmic scale,
+    of how many samples support a vertex); vertices whose density lies more than ``density_trim``
+    below the median density are removed, with their triangles. ``density_trim=None`` keeps all.
+
+    Args:
+        points: (N, 3) points in metres, N >= 10, numpy or torch.
+        normals: (N, 3) normals pointing out of the surface (e.g. from :func:`sample_surface`); their
+            length does not matter.
+        colors: optional (N, 3) colours, uint8 in [0, 255] or floats in [0, 1]; they are carried to the
+            vertices (as uint8 RGBA vertex colours).
+        depth: octree depth, 1..12 (7 gives about 128 cells across the points' bounding box).
+        density_trim: how far below the median density (log scale) a vertex may lie, > 0, or None.
+    Returns:
+        trimesh.Trimesh in metres (process=False), with vertex colours when ``colors`` is given.
+    """
+    pts = _check_points(points, "points")
+    nrm = _check_points(normals, "normals")
+    if len(pts) < 10:
+        raise ValueError(f"points has {len(pts)} rows; Poisson reconstruction needs at least 10 points")
+    if nrm.shape != pts.shape:
+        raise ValueError(f"normals has shape {nrm.shape}, expected {pts.shape} to match points")
+    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
+        raise ValueError("points and normals must be finite (remove NaN / inf rows first)")
+    depth = _check_count(depth, "depth")
+    if depth > 12:
+        raise ValueError(f"depth={depth} must be at most 12 (the octree has 2**depth cells per side)")
+    if density_trim is not None:
+        density_trim = _check_positive(density_trim, "density_trim", "log-density units, or None")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.normals = o3d.utility.Vector3dVector(nrm)
+    if colors is not None:
+        rgb = _to_numpy(colors, "colors")
+        if rgb.shape != pts.shape:
+            raise ValueError(f"colors has shape {rgb.shape}, expected {pts.shape} to match points")
+        rgb = rgb.astype(np.float64) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
+        if rgb.size and (rgb.min() < 0 or rgb.max() > 1):
+            raise ValueError(f"colors must be uint8 in [0, 255] or floats in [0, 1], got values in [{rgb.min()}, {rgb.max()}]")
+        pcd.colors = o3d.utility.Vector3dVector(rgb)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        recon, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth, n_threads=1)
+    verts = np.asarray(recon.vertices, dtype=np.float64)
+    faces = np.asarray(recon.triangles, dtype=np.int64)
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    if colors is not None and len(verts):
+        vc = np.clip(np.rint(np.asarray(recon.vertex_colors) * 255.0), 0, 255).astype(np.uint8)
+        mesh.visual.vertex_colors = np.concatenate([vc, np.full((len(vc), 1), 255, np.uint8)], 1)
+    if density_trim is not None and len(verts):
+        dens = np.asarray(densities, dtype=np.float64)
+        keep = dens >= np.median(dens) - density_trim
+        if not keep.all():
+            mesh.update_faces(keep[mesh.faces].all(1))
+            mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+# --- SDF grid -> mesh ----------------------------------------------------------------------------
 def marching_cubes(volume, grid: VoxelGrid, level: float = 0.0, valid=None, colors=None) -> trimesh.Trimesh:
     """Extract the ``level`` iso-surface of a volume as a mesh in world coordinates (Figure 2.4).
 
@@ -37,6 +404,7 @@ def marching_cubes(volume, grid: VoxelGrid, level: float = 0.0, valid=None, colo
     Returns:
         trimesh.Trimesh (possibly empty) with vertices in metres.
     """
+    grid = _check_grid(grid)
     vol = _to_numpy(volume, "volume").astype(np.float32)
     if vol.shape != grid.shape:
         raise ValueError(f"volume has shape {vol.shape}, expected the grid's {grid.shape}")
@@ -65,3 +433,223 @@ def marching_cubes(volume, grid: VoxelGrid, level: float = 0.0, valid=None, colo
         vc = np.clip(rgb[tuple(idx.T)], 0, 255).astype(np.uint8)
         mesh.visual.vertex_colors = np.concatenate([vc, np.full((len(vc), 1), 255, np.uint8)], 1)
     return mesh
+
+
+# --- implicit neural SDF (DeepSDF for one shape) -------------------------------------------------
+class ImplicitSDF(torch.nn.Module):
+    """An MLP that maps a 3D point to its signed distance: a DeepSDF for one shape (Section 2.1.4).
+
+    DeepSDF (Park et al. 2019) uses 8 layers of 512 units and feeds the input again into the middle
+    layer (a skip connection); this is the same design, smaller: ``num_layers`` hidden layers of
+    ``hidden`` ReLU units, with the input concatenated to the input of hidden layer
+    ``num_layers // 2``, and a linear output. Without a shape code it represents a single shape.
+
+    The network works in *normalised* coordinates ``u = (x - center) / scale`` (the shape inside
+    [-1, 1]^3) and predicts the SDF in those units; :meth:`forward` converts both ways, so callers use
+    metres. ``center`` and ``scale`` are buffers, saved in the ``state_dict``.
+
+    Args:
+        hidden: width of each hidden layer.
+        num_layers: number of hidden layers (>= 2).
+        center: (3,) world point, metres, mapped to u = 0.
+        scale: metres per normalised unit, > 0.
+
+    Shapes: ``forward(xyz)`` takes (..., 3) float points in metres and returns (...) float32 signed
+    distances in metres (positive outside).
+    """
+
+    def __init__(self, hidden: int = 128, num_layers: int = 4, center=(0.0, 0.0, 0.0), scale: float = 1.0):
+        super().__init__()
+        hidden = _check_count(hidden, "hidden")
+        num_layers = _check_count(num_layers, "num_layers")
+        if num_layers < 2:
+            raise ValueError(f"num_layers={num_layers} must be at least 2 (the skip connection joins the middle)")
+        center = np.asarray(center, dtype=np.float64)
+        if center.shape != (3,) or not np.isfinite(center).all():
+            raise ValueError(f"center={center.tolist()!r} must be 3 finite numbers (metres)")
+        scale = _check_positive(scale, "scale", "metres")
+        self.skip = num_layers // 2
+        layers = []
+        for i in range(num_layers):
+            fan_in = 3 if i == 0 else hidden + (3 if i == self.skip else 0)
+            layers.append(torch.nn.Linear(fan_in, hidden))
+        self.layers = torch.nn.ModuleList(layers)
+        self.out = torch.nn.Linear(hidden, 1)
+        self.register_buffer("center", torch.tensor(center, dtype=torch.float32))
+        self.register_buffer("scale", torch.tensor(scale, dtype=torch.float32))
+
+    def normalized_sdf(self, u: torch.Tensor) -> torch.Tensor:
+        """(..., 3) normalised points -> (...) SDF in normalised units (what is trained)."""
+        h = u
+        for i, layer in enumerate(self.layers):
+            if i == self.skip:
+                h = torch.cat([h, u], -1)
+            h = torch.relu(layer(h))
+        return self.out(h).squeeze(-1)
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        if not isinstance(xyz, torch.Tensor):
+            raise TypeError(f"xyz must be a torch.Tensor of shape (..., 3), got {type(xyz).__name__}")
+        if xyz.shape[-1:] != (3,):
+            raise ValueError(f"xyz must have shape (..., 3), got {tuple(xyz.shape)}")
+        u = (xyz.to(self.center.dtype) - self.center) / self.scale
+        return self.normalized_sdf(u) * self.scale
+
+
+def _training_samples(mesh, num_samples, surface_fraction, noise, center, scale, rng):
+    """Points (normalised, float32) and their normalised SDF, DeepSDF-style."""
+    num_surface = int(round(num_samples * surface_fraction))
+    num_uniform = num_samples - num_surface
+    surface, _, _ = sample_surface(mesh, max(num_surface, 1), seed=int(rng.integers(2**31)))
+    u_surface = (surface[:num_surface] - center) / scale
+    sigmas = np.asarray(noise, dtype=np.float64)[np.arange(num_surface) % len(noise)]
+    near = u_surface + rng.normal(size=u_surface.shape) * sigmas[:, None]
+    uniform = rng.uniform(-1.1, 1.1, size=(num_uniform, 3))
+    u = np.concatenate([near, uniform]).astype(np.float32)
+    sdf = signed_distance(mesh, u.astype(np.float64) * scale + center) / scale
+    return u, sdf.astype(np.float32)
+
+
+def _train_implicit(model, u, target, steps, batch_size, clamp, lr, scale, seed, progress) -> list[float]:
+    """Adam on the clamped L1 loss (see :func:`fit_implicit_sdf`); returns per-step losses in metres."""
+    batches = torch.Generator(device="cpu").manual_seed(seed)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps, eta_min=lr / 20)
+    losses = []
+    bar = trange(steps, desc="fit implicit SDF", disable=not progress, leave=False)
+    for step in bar:
+        idx = torch.randint(0, len(u), (batch_size,), generator=batches).to(u.device)
+        pred = model.normalized_sdf(u[idx]).clamp(-clamp, clamp)
+        loss = (pred - target[idx]).abs().mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        losses.append(float(loss.detach()) * scale)
+        if progress and (step % 25 == 0 or step == steps - 1):
+            bar.set_postfix(loss_m=f"{losses[-1]:.4f}")
+    return losses
+
+
+def fit_implicit_sdf(
+    mesh: trimesh.Trimesh,
+    steps: int = 500,
+    *,
+    hidden: int = 128,
+    num_layers: int = 4,
+    num_samples: int = 100_000,
+    surface_fraction: float = 0.8,
+    noise=(0.05, 0.015),
+    clamp: float = 0.1,
+    batch_size: int = 2048,
+    lr: float = 2e-3,
+    seed: int = 0,
+    device="cpu",
+    progress: bool = True,
+):
+    """Fit an :class:`ImplicitSDF` to one watertight mesh, as DeepSDF does per shape (Section 2.1.4).
+
+    Training data, drawn once (normalised units: the mesh's bounding box is centred and scaled so its
+    largest half-extent is 1):
+
+    * ``surface_fraction`` of ``num_samples`` points near the surface: area-weighted surface samples
+      (:func:`sample_surface`) moved by Gaussian noise, alternating the standard deviations in
+      ``noise`` (DeepSDF's variances 0.0025 and 0.00025 are these 0.05 and 0.015);
+    * the rest uniform in the box [-1.1, 1.1]^3 around the shape;
+
+    each with its exact signed distance (:func:`signed_distance`). Every step draws ``batch_size`` of
+    them at random and minimises DeepSDF's clamped L1 loss
+
+        L = mean | clamp(f(u), -δ, δ) - clamp(s, -δ, δ) |,   δ = ``clamp`` (DeepSDF: 0.1),
+
+    which spends the network's capacity near the surface (farther than δ only the sign matters),
+    with Adam and a cosine learning-rate decay from ``lr`` to ``lr / 20``.
+
+    Args:
+        mesh: a watertight trimesh.Trimesh in metres.
+        steps: optimisation steps, >= 1.
+        hidden, num_layers: the MLP's size (see :class:`ImplicitSDF`).
+        num_samples: number of training points.
+        surface_fraction: share of them near the surface, in [0, 1].
+        noise: standard deviations (normalised units) of the perturbation of surface samples.
+        clamp: δ in normalised units (a fraction of the shape's largest half-extent), > 0.
+        batch_size: points per step.
+        lr: Adam's initial learning rate.
+        seed: seeds the samples, the initialisation and the batches (the global torch RNG is left
+            untouched).
+        device: torch device to train on.
+        progress: show a ``tqdm.auto`` progress bar.
+    Returns:
+        (model, losses): the trained ImplicitSDF in eval mode on ``device`` (metres in, metres out),
+        and the list of ``steps`` per-step losses as floats, converted to metres (``L * scale``).
+    """
+    mesh = _check_mesh(mesh, watertight=True)
+    steps = _check_count(steps, "steps")
+    num_samples = _check_count(num_samples, "num_samples")
+    batch_size = _check_count(batch_size, "batch_size")
+    clamp = _check_positive(clamp, "clamp", "normalised units")
+    lr = _check_positive(lr, "lr", "a learning rate")
+    if not (isinstance(surface_fraction, numbers.Real) and 0.0 <= surface_fraction <= 1.0):
+        raise ValueError(f"surface_fraction={surface_fraction!r} must be a number in [0, 1]")
+    noise = tuple(float(n) for n in np.atleast_1d(np.asarray(noise, dtype=np.float64)))
+    if not noise or min(noise) < 0 or not np.isfinite(noise).all():
+        raise ValueError(f"noise={noise!r} must be one or more non-negative standard deviations")
+    device = torch.device(device)
+
+    lower, upper = np.asarray(mesh.bounds[0], np.float64), np.asarray(mesh.bounds[1], np.float64)
+    center = (lower + upper) / 2
+    scale = float((upper - lower).max() / 2)
+    if not scale > 0:
+        raise ValueError(f"mesh has an empty bounding box {lower.tolist()}..{upper.tolist()}")
+    rng = np.random.default_rng(seed)
+    u, target = _training_samples(mesh, num_samples, surface_fraction, noise, center, scale, rng)
+    u = torch.from_numpy(u).to(device)
+    target = torch.from_numpy(target).to(device).clamp(-clamp, clamp)
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = ImplicitSDF(hidden, num_layers, center=center, scale=scale)
+    model = model.to(device).train()
+    losses = _train_implicit(model, u, target, steps, batch_size, clamp, lr, scale, seed, progress)
+    return model.eval(), losses
+
+
+@torch.no_grad()
+def implicit_to_sdf(model: torch.nn.Module, grid: VoxelGrid, batch_size: int = 65536) -> np.ndarray:
+    """Evaluate an implicit SDF at every voxel centre of ``grid`` (any resolution: Section 2.1.4).
+
+    Args:
+        model: a module mapping (N, 3) float32 points in metres to (N,) signed distances in metres,
+            e.g. :class:`ImplicitSDF`; it runs on the device of its first parameter.
+        grid: the voxel grid.
+        batch_size: points per forward pass.
+    Returns:
+        (X, Y, Z) float32 numpy array, metres.
+    """
+    if not isinstance(model, torch.nn.Module):
+        raise TypeError(f"model must be a torch.nn.Module mapping (N, 3) points to (N,) distances, got {type(model).__name__}")
+    grid = _check_grid(grid)
+    batch_size = _check_count(batch_size, "batch_size")
+    param = next(model.parameters(), None)
+    device = param.device if param is not None else torch.device("cpu")
+    was_training = model.training
+    model.eval()
+    centres = torch.from_numpy(grid.centers().reshape(-1, 3).astype(np.float32))
+    out = torch.empty(len(centres), dtype=torch.float32)
+    for start in range(0, len(centres), batch_size):
+        chunk = centres[start:start + batch_size].to(device)
+        pred = model(chunk)
+        if pred.shape != (len(chunk),):
+            pred = pred.reshape(-1)
+            if pred.shape != (len(chunk),):
+                raise ValueError(f"model returned shape {tuple(pred.shape)} for {len(chunk)} points, expected ({len(chunk)},)")
+        out[start:start + batch_size] = pred.float().cpu()
+    model.train(was_training)
+    return out.reshape(grid.shape).numpy()
+
+
+def implicit_to_mesh(model: torch.nn.Module, grid: VoxelGrid, batch_size: int = 65536) -> trimesh.Trimesh:
+    """Mesh the zero level set of an implicit SDF: :func:`implicit_to_sdf` on ``grid``, then
+    :func:`marching_cubes` (world coordinates, metres). A finer grid gives a finer mesh from the
+    same network."""
+    return marching_cubes(implicit_to_sdf(model, grid, batch_size), grid, level=0.0)

@@ -64,7 +64,7 @@ def test_student_copy_stubs_each_solution(path):
     assert len(student.cells) == len(nb.cells)
     number = 0
     for original, copy in zip(nb.cells, student.cells):
-        if BEGIN not in original.source:
+        if original.cell_type != "code" or BEGIN not in original.source:
             assert copy.source == original.source
             continue
         # Outside the markers nothing changes; each block becomes one stub at the marker's indentation.
