@@ -66,7 +66,7 @@ def _notebook_step(notebook: Path, out: Path, quick: bool) -> Step:
         executed.parent.mkdir(parents=True, exist_ok=True)
         metrics.parent.mkdir(parents=True, exist_ok=True)
         metrics.unlink(missing_ok=True)
-        partial = executed.with_name(f".{executed.name}.partial")
+        partial = executed.with_name(f".partial.{executed.name}")
         papermill.execute_notebook(
             str(notebook), str(partial), kernel_name=KERNEL, cwd=str(notebook.parent), progress_bar=False,
             parameters={"QUICK": quick, "METRICS_PATH": str(metrics.resolve())},
@@ -150,7 +150,9 @@ def reproduce(out: Path, quick: bool = False, force: bool = False) -> int:
 
 
 def _collect_metrics(out: Path, state: dict, quick: bool) -> dict:
-    notebooks = {p.stem: read_json(p, default={}) for p in sorted((out / "metrics").glob("*.json"))}
+    notebooks = {}
+    for path in sorted((out / "metrics").glob("*.json")):  # each notebook saves {its stem: figures}
+        notebooks.update(read_json(path, default={}) or {path.stem: {}})
     return {
         "mode": "quick" if quick else "full",
         "environment": _environment(),
@@ -168,6 +170,10 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _is_table(value) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(row, dict) for row in value)
+
+
 def _flatten(values: dict, prefix: str = "") -> list[tuple[str, object]]:
     rows = []
     for key, value in values.items():
@@ -177,6 +183,12 @@ def _flatten(values: dict, prefix: str = "") -> list[tuple[str, object]]:
         else:
             rows.append((name, value))
     return rows
+
+
+def _markdown_table(rows: list[dict]) -> list[str]:
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    lines = ["| " + " | ".join(columns) + " |", "| " + " | ".join("---:" for _ in columns) + " |"]
+    return lines + ["| " + " | ".join(_fmt(row.get(c, "")) for c in columns) + " |" for row in rows]
 
 
 def render_report(metrics: dict) -> str:
@@ -219,8 +231,12 @@ def render_report(metrics: dict) -> str:
     for notebook, values in metrics["notebooks"].items():
         lines += ["", f"## Notebook {notebook}", ""]
         rows = _flatten(values)
-        if rows:
-            lines += ["| figure | value |", "| --- | ---: |"] + [f"| {k} | {_fmt(v)} |" for k, v in rows]
-        else:
+        scalars = [(k, v) for k, v in rows if not _is_table(v)]
+        if scalars:
+            lines += ["| figure | value |", "| --- | ---: |"] + [f"| {k} | {_fmt(v)} |" for k, v in scalars]
+        for key, value in rows:
+            if _is_table(value):
+                lines += ["", f"`{key}`:", ""] + _markdown_table(value)
+        if not rows:
             lines.append("(no figures recorded)")
     return "\n".join(lines) + "\n"
