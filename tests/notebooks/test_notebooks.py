@@ -3,6 +3,7 @@ bottom in QUICK mode through papermill (its own asserts check what it teaches), 
 free of warnings, and its student copy stubs each exercise solution."""
 
 import re
+import subprocess
 from pathlib import Path
 
 import nbformat
@@ -20,13 +21,26 @@ def test_the_lessons_exist():
     assert [p.stem[:2] for p in NOTEBOOKS][:3] == ["00", "01", "02"]
 
 
+def staged_notebook(path):
+    """The notebook as git's index holds it (what gets committed); the working copy when the file is
+    not tracked. A learner's JupyterLab autosaves outputs into the working copy, which is fine."""
+    repo = path.parents[1]
+    proc = subprocess.run(["git", "show", f":{path.relative_to(repo).as_posix()}"], cwd=repo, capture_output=True, text=True)
+    return nbformat.reads(proc.stdout, as_version=4) if proc.returncode == 0 else nbformat.read(path, as_version=4)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=IDS)
+def test_committed_without_outputs(path):
+    code = [c for c in staged_notebook(path).cells if c.cell_type == "code"]
+    assert all(not c.outputs and c.execution_count is None for c in code), "commit notebooks without outputs"
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=IDS)
 def test_structure(path):
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
     assert nb.metadata["kernelspec"]["name"] == "priors3d"
     code = [c for c in nb.cells if c.cell_type == "code"]
-    assert all(not c.outputs and c.execution_count is None for c in code), "commit notebooks without outputs"
     assert nb.cells[0].cell_type == "markdown" and nb.cells[0].source.startswith(f"# {path.stem[:2]}")
     params = [c for c in code if "parameters" in c.metadata.get("tags", [])]
     assert len(params) == 1, "exactly one cell tagged 'parameters'"
