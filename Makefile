@@ -68,7 +68,7 @@ student: setup
 
 lab: setup
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks \
-	  --MappingKernelManager.default_kernel_name=$(KERNEL)
+	  --MappingKernelManager.default_kernel_name=$(KERNEL) $(if $(filter 0,$(shell id -u)),--allow-root)
 
 clean-results:
 	rm -rf $(RESULTS)
