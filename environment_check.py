@@ -61,7 +61,7 @@ MIN_PYTHON = (3, 11)
 KERNEL_NAME = "priors3d"
 RENDER_TIMEOUT_S = 90
 
-FIX_PACKAGES = "make setup (or .venv/bin/pip install -r requirements.txt)"
+FIX_PACKAGES = ".venv/bin/pip install -r requirements.txt (make setup installs them only into a new .venv)"
 FIX_PRIORS3D = "pip install -e . (from the repository root; `make setup` does it)"
 FIX_KERNEL = f"make setup (or python -m ipykernel install --sys-prefix --name {KERNEL_NAME})"
 FIX_DATA = "python -m priors3d make-sample --out data_small (regenerates it) or git checkout data_small"
