@@ -174,16 +174,15 @@ def fuse_window(c0, c1, c2, proj, depth, tsdf, weight, color, rgb, width: int, h
     v = sv.mul_(inv_z).round_()
     in_view = (z > 0) & (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
     # Each voxel's depth measurement (pixel 0 stands in outside the view; masked below).
-    pixel = v.mul_(width).add_(u).masked_fill_(~in_view, 0.0).long()
+    pixel = v.mul_(width).add_(u).masked_fill_(~in_view, 0.0).int()
     measured = depth[pixel]
     sdf = measured.sub(z).div_(voxel_size)
-    update = in_view & (measured > 0) & (sdf >= -trunc)
-    new = sdf.clamp_(max=trunc)
-    w_new = weight + 1.0
-    tsdf.copy_(torch.where(update, tsdf.mul(weight).add_(new).div_(w_new), tsdf))
+    update = in_view.logical_and_(measured > 0).logical_and_(sdf >= -trunc)
+    # Running average as an increment: t <- t + (t_new - t) / (w + 1) where updated, else + 0.
+    gain = (weight + 1.0).reciprocal_().mul_(update)
     if color is not None:
-        blended = (color * weight[..., None]).add_(rgb[pixel]).div_(w_new[..., None])
-        color.copy_(torch.where(update[..., None], blended, color))
-    weight.add_(update.to(weight.dtype))
+        color.add_((rgb[pixel] - color).mul_(gain[..., None]))
+    tsdf.add_(sdf.clamp_(max=trunc).sub_(tsdf).mul_(gain))
+    weight.add_(update)
     return update.sum()
 

@@ -187,3 +187,13 @@ def test_colour_arguments_are_checked():
         TSDFVolume(VoxelGrid((0, 0, 0), 0.1, (2, 2, 2)), color=True).integrate(np.ones((4, 4), np.float32), K, np.eye(4), np.zeros((4, 3, 3)))
     with pytest.raises(ValueError, match="trunc_voxels"):
         TSDFVolume(VoxelGrid((0, 0, 0), 0.1, (2, 2, 2)), trunc_voxels=0)
+
+
+def test_voxels_on_the_camera_plane_are_skipped():
+    # The voxel centre (0, 0, 0) sits at the camera centre: z = 0 projects to NaN, which must not
+    # become a pixel index.
+    grid = VoxelGrid((-0.25, -0.25, -0.25), 0.1, (5, 5, 5))
+    K = intrinsics(10.0, 10.0, 3.5, 3.5)
+    vol = TSDFVolume(grid)
+    vol.integrate(np.full((8, 8), 0.2, np.float32), K, np.eye(4))
+    assert vol.weight[2, 2, 2] == 0 and vol.weight[2, 2, 3] == 1
