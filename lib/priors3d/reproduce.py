@@ -205,7 +205,8 @@ def render_report(metrics: dict) -> str:
         "| step | seconds | finished |",
         "| --- | ---: | --- |",
     ]
-    lines += [f"| {name} | {s['seconds']} | {s['finished']} |" for name, s in metrics["steps"].items()]
+    steps = sorted(metrics["steps"].items(), key=lambda item: item[1]["finished"])
+    lines += [f"| {name} | {s['seconds']} | {s['finished']} |" for name, s in steps]
     bench = metrics.get("bench_fusion")
     if bench:
         s = bench["settings"]
