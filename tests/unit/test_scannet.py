@@ -1,0 +1,361 @@
+"""ScanNet readers, on small files that the tests write themselves (no download)."""
+
+import json
+import struct
+import tracemalloc
+import zlib
+
+import numpy as np
+import pytest
+
+from priors3d.classes import class_by_name
+from priors3d.data.scannet import (
+    ScanNetFormatError,
+    instance_labels,
+    iter_sens_frames,
+    read_aggregation,
+    read_label_map,
+    read_mesh,
+    read_segments,
+    read_sens,
+    read_sens_header,
+    scannet_class_id,
+    write_sens,
+)
+
+H, W = 12, 16  # colour
+HD, WD = 6, 8  # depth
+N = 5
+NAME = "StructureSensor"
+# byte offsets of header fields for NAME (version 4, uint64 length, name, 4 x 64-byte matrices, ...)
+OFF_NAME_LEN = 4
+OFF_COMP = 12 + len(NAME) + 256
+OFF_SIZES = OFF_COMP + 8
+OFF_SHIFT = OFF_SIZES + 16
+OFF_NFRAMES = OFF_SHIFT + 4
+HEADER_BYTES = OFF_NFRAMES + 8
+
+
+def _id(i):
+    return class_by_name(i).id
+
+
+def _rotz(a, t):
+    T = np.eye(4)
+    c, s = np.cos(a), np.sin(a)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = t
+    return T
+
+
+@pytest.fixture
+def sens(tmp_path):
+    rng = np.random.default_rng(0)
+    # smooth colour images (JPEG-friendly) that differ per frame
+    yy, xx = np.mgrid[0:H, 0:W]
+    color = np.stack([np.stack([xx * 10 + 20 * i, yy * 15, np.full_like(xx, 40 * i)], -1)
+                      for i in range(N)]).astype(np.uint8)
+    depth = rng.integers(0, 5000, size=(N, HD, WD)).astype(np.uint16)
+    depth[:, 0, 0] = 0
+    poses = np.stack([_rotz(0.3 * i, [0.1 * i, -0.2, 1.5]) for i in range(N)])
+    poses[3] = -np.inf  # lost tracking, as ScanNet stores it
+    Kc = np.array([[20.0, 0, 7.5], [0, 21.0, 5.5], [0, 0, 1]])
+    Kd = np.array([[10.0, 0, 3.5], [0, 10.5, 2.5], [0, 0, 1]])
+    ext = _rotz(0.1, [0.02, 0, 0])
+    path = write_sens(tmp_path / "scene.sens", color, depth, poses, Kc, Kd, sensor_name=NAME,
+                      extrinsic_depth=ext, timestamps_color=np.arange(N) * 1000 + 7,
+                      timestamps_depth=np.arange(N) * 1000 + 9)
+    return dict(path=path, color=color, depth=depth, poses=poses, Kc=Kc, Kd=Kd, ext=ext)
+
+
+def test_sens_round_trip(sens):
+    d = read_sens(sens["path"])
+    assert (d.version, d.sensor_name, d.num_frames) == (4, NAME, N)
+    assert (d.color_width, d.color_height, d.depth_width, d.depth_height) == (W, H, WD, HD)
+    assert (d.color_compression_name, d.depth_compression_name, d.depth_shift) == ("jpeg", "zlib_ushort", 1000.0)
+    np.testing.assert_allclose(d.K_color, sens["Kc"], rtol=1e-6)
+    np.testing.assert_allclose(d.K_depth, sens["Kd"], rtol=1e-6)
+    assert d.intrinsic_color.shape == (4, 4) and d.intrinsic_color[3, 3] == 1
+    np.testing.assert_allclose(d.extrinsic_depth, sens["ext"], atol=1e-6)
+    np.testing.assert_array_equal(d.extrinsic_color, np.eye(4))
+    assert d.cam_to_world.shape == (N, 4, 4) and d.cam_to_world.dtype == np.float64
+    np.testing.assert_array_equal(d.valid, [True, True, True, False, True])
+    ok = d.valid
+    np.testing.assert_allclose(d.cam_to_world[ok], sens["poses"][ok], atol=1e-6)
+    assert np.isneginf(d.cam_to_world[3]).all()
+    np.testing.assert_array_equal(d.timestamps_color, np.arange(N) * 1000 + 7)
+    np.testing.assert_array_equal(d.timestamps_depth, np.arange(N) * 1000 + 9)
+    assert d.color.shape == (N, H, W, 3) and d.color.dtype == np.uint8
+    err = np.abs(d.color.astype(int) - sens["color"].astype(int))
+    assert err.mean() < 4 and err.max() < 40  # lossy JPEG
+    assert d.depth.shape == (N, HD, WD) and d.depth.dtype == np.float32
+    np.testing.assert_array_equal(d.depth, sens["depth"].astype(np.float32) / np.float32(1000))
+    np.testing.assert_array_equal(np.rint(d.depth * 1000).astype(np.uint16), sens["depth"])  # exact
+
+
+def test_sens_raw_colour_is_exact_and_float_depth_is_quantised(tmp_path, sens):
+    color = sens["color"][:2]
+    depth_m = np.array([[[0.5, np.nan], [-1, 2.0004]]] * 2, dtype=np.float32)
+    p = write_sens(tmp_path / "raw.sens", color, depth_m, sens["poses"][:2], sens["Kc"], sens["Kd"],
+                   color_compression="raw")
+    d = read_sens(p)
+    np.testing.assert_array_equal(d.color, color)
+    np.testing.assert_array_equal(d.depth[0], np.array([[500, 0], [0, 2000]], np.float32) / np.float32(1000))
+
+
+def test_sens_frame_skip_and_max_frames(sens):
+    d = read_sens(sens["path"], frame_skip=2)
+    np.testing.assert_array_equal(d.frame_indices, [0, 2, 4])
+    np.testing.assert_array_equal(d.depth, sens["depth"][[0, 2, 4]].astype(np.float32) / np.float32(1000))
+    d = read_sens(sens["path"], frame_skip=2, max_frames=2)
+    np.testing.assert_array_equal(d.frame_indices, [0, 2])
+    d = read_sens(sens["path"], max_frames=0)
+    assert d.color.shape == (0, H, W, 3) and d.depth.shape == (0, HD, WD) and d.num_frames == N
+    frames = list(iter_sens_frames(sens["path"], frame_skip=3))
+    assert [f.index for f in frames] == [0, 3] and [f.valid for f in frames] == [True, False]
+    assert read_sens_header(sens["path"]).num_frames == N
+    for bad in (dict(frame_skip=0), dict(frame_skip=1.5), dict(max_frames=-1)):
+        with pytest.raises(ValueError):
+            read_sens(sens["path"], **bad)
+
+
+def _patched(tmp_path, src, offset, fmt, value, name="bad.sens"):
+    data = bytearray(src.read_bytes())
+    struct.pack_into(fmt, data, offset, value)
+    p = tmp_path / name
+    p.write_bytes(bytes(data))
+    return p
+
+
+@pytest.mark.parametrize(
+    "offset, fmt, value, field",
+    [
+        (0, "<I", 3, "version"),
+        (OFF_NAME_LEN, "<Q", 2**62, "sensor_name length"),
+        (OFF_COMP, "<i", 7, "color_compression_type"),
+        (OFF_COMP, "<i", -1, "color_compression_type"),
+        (OFF_COMP + 4, "<i", 2, "depth_compression_type"),  # occi: known but unsupported
+        (OFF_SIZES, "<I", 2**31, "color_width"),
+        (OFF_SIZES + 12, "<I", 0, "depth_height"),
+        (OFF_SIZES, "<I", 16000, "color_width*color_height"),  # each side ok, product too large
+        (OFF_SHIFT, "<f", 0.0, "depth_shift"),
+        (OFF_NFRAMES, "<Q", 2**60, "num_frames"),
+    ],
+)
+def test_malformed_header_raises_naming_field(tmp_path, sens, offset, fmt, value, field):
+    if field == "color_width*color_height":
+        data = bytearray(sens["path"].read_bytes())
+        struct.pack_into("<II", data, OFF_SIZES, 16000, 16000)
+        p = tmp_path / "bad.sens"
+        p.write_bytes(bytes(data))
+    else:
+        p = _patched(tmp_path, sens["path"], offset, fmt, value)
+    tracemalloc.start()
+    try:
+        with pytest.raises(ScanNetFormatError, match=f"field {field.replace('*', '[*]')}=") as e:
+            read_sens(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert str(p) in str(e.value)
+    assert peak < 20 * 2**20  # never allocated anything near the absurd sizes
+    assert isinstance(e.value, ValueError)
+
+
+def test_truncated_and_corrupt_frames(tmp_path, sens):
+    data = sens["path"].read_bytes()
+    p = tmp_path / "cut.sens"
+    p.write_bytes(data[: len(data) - 200])  # cuts into the last frame
+    with pytest.raises(ScanNetFormatError, match=r"frame\[4\]") as e:
+        read_sens(p)
+    assert str(p) in str(e.value)
+    assert len(read_sens(p, max_frames=4).frame_indices) == 4  # earlier frames still readable
+    p.write_bytes(data[: HEADER_BYTES - 3])
+    with pytest.raises(ScanNetFormatError, match="truncated"):
+        read_sens(p)
+    # a huge per-frame byte count in frame 0 (colour size at header + 64 + 16 bytes)
+    p = _patched(tmp_path, sens["path"], HEADER_BYTES + 64 + 16, "<Q", 2**40, "huge.sens")
+    with pytest.raises(ScanNetFormatError, match=r"frame\[0\]\.color_size_bytes="):
+        read_sens(p)
+    # a corrupt zlib stream in frame 0: flip the bytes of the depth payload
+    c_len, d_len = struct.unpack_from("<QQ", data, HEADER_BYTES + 64 + 16)
+    start = HEADER_BYTES + 96 + c_len
+    bad = bytearray(data)
+    bad[start:start + d_len] = bytes(d_len)
+    p.write_bytes(bytes(bad))
+    with pytest.raises(ScanNetFormatError, match=r"frame\[0\]\.depth="):
+        read_sens(p)
+
+
+def test_depth_that_inflates_too_much_is_rejected(tmp_path, sens):
+    # a zlib bomb: far more than HD*WD*2 bytes once inflated; rejected without inflating it all
+    data = sens["path"].read_bytes()
+    c_len, d_len = struct.unpack_from("<QQ", data, HEADER_BYTES + 64 + 16)
+    bomb = zlib.compress(bytes(50_000_000))
+    start = HEADER_BYTES + 96 + c_len
+    new = bytearray(data[:start] + bomb + data[start + d_len:])
+    struct.pack_into("<Q", new, HEADER_BYTES + 64 + 24, len(bomb))
+    p = tmp_path / "bomb.sens"
+    p.write_bytes(bytes(new))
+    with pytest.raises(ScanNetFormatError, match=r"frame\[0\]\.depth=.*inflate"):
+        read_sens(p)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        read_sens(tmp_path / "nope.sens")
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+VERTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.5]], dtype=np.float32)
+COLS = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 0, 255, 255], [10, 20, 30, 255]], dtype=np.uint8)
+FACES = np.array([[0, 1, 2], [1, 3, 2]])
+
+
+def test_read_mesh_ascii_ply(tmp_path):
+    lines = ["ply", "format ascii 1.0", f"element vertex {len(VERTS)}", "property float x", "property float y",
+             "property float z", "property uchar red", "property uchar green", "property uchar blue",
+             "property uchar alpha", f"element face {len(FACES)}", "property list uchar int vertex_indices",
+             "end_header"]
+    lines += [" ".join(map(str, [*v, *c])) for v, c in zip(VERTS.tolist(), COLS.tolist())]
+    lines += ["3 " + " ".join(map(str, f)) for f in FACES.tolist()]
+    p = tmp_path / "m.ply"
+    p.write_text("\n".join(lines) + "\n")
+    mesh = read_mesh(p)
+    np.testing.assert_allclose(mesh.vertices, VERTS)
+    np.testing.assert_array_equal(mesh.visual.vertex_colors, COLS)
+    np.testing.assert_array_equal(mesh.faces, FACES)
+
+
+def test_read_mesh_binary_ply_like_scannet(tmp_path):
+    # the layout of ScanNet's *_vh_clean_2.ply: binary little endian, float xyz + uchar rgba
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(VERTS)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\n"
+              f"element face {len(FACES)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    body = b"".join(struct.pack("<3f4B", *v, *c) for v, c in zip(VERTS.tolist(), COLS.tolist()))
+    body += b"".join(struct.pack("<B3i", 3, *f) for f in FACES.tolist())
+    p = tmp_path / "scene_vh_clean_2.ply"
+    p.write_bytes(header + body)
+    mesh = read_mesh(p)
+    np.testing.assert_allclose(mesh.vertices, VERTS)
+    np.testing.assert_array_equal(mesh.visual.vertex_colors, COLS)
+    np.testing.assert_array_equal(mesh.faces, FACES)
+
+
+def test_read_mesh_errors(tmp_path):
+    p = tmp_path / "nocol.ply"
+    p.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                 "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                 "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    with pytest.raises(ScanNetFormatError, match="colour") as e:
+        read_mesh(p)
+    assert str(p) in str(e.value)
+    assert len(read_mesh(p, require_colors=False).vertices) == 3
+    with pytest.raises(FileNotFoundError):
+        read_mesh(tmp_path / "none.ply")
+
+
+# ---------------------------------------------------------------------------------------------------
+
+LABELS_TSV = (
+    "id\traw_category\tcategory\tcount\tnyu40id\teigen13id\tnyuClass\tnyu40class\n"
+    "1\twall\twall\t100\t1\t12\twall\twall\n"
+    "2\tchair\tchair\t50\t5\t4\tchair\tchair\n"
+    "3\tfloor\tfloor\t40\t2\t5\tfloor\tfloor\n"
+    "4\ttrash can\ttrash can\t30\t39\t6\tgarbage bin\totherfurniture\n"
+    "5\tdesk\tdesk\t20\t14\t10\tdesk\tdesk\n"
+    "6\tbed\tbed\t10\t4\t1\tbed\tbed\n"
+    "7\tmonitor\tmonitor\t9\t40\t7\tmonitor\totherprop\n"
+    "8\tunlabelled thing\tthing\t1\t\t\t\t\n"
+)
+
+
+def _write(tmp_path, name, obj):
+    p = tmp_path / name
+    p.write_text(obj if isinstance(obj, str) else json.dumps(obj))
+    return p
+
+
+def test_labels_segments_aggregation_to_our_classes(tmp_path):
+    tsv = _write(tmp_path, "scannetv2-labels.combined.tsv", LABELS_TSV)
+    lm = read_label_map(tsv)
+    assert lm["chair"] == 5 and lm["trash can"] == 39 and "unlabelled thing" not in lm
+    assert read_label_map(tsv, value="nyu40class")["desk"] == "desk"
+    assert read_label_map(tsv, key="category", value="eigen13id")["trash can"] == 6
+
+    #            v0 v1 v2 v3  v4  v5 v6 v7 v8 v9 v10
+    seg = [7, 7, 3, 3, 11, 20, 20, 5, 9, 8, 42]
+    segs = _write(tmp_path, "scene_vh_clean_2.0.010000.segs.json",
+                  {"params": {"kThresh": "0.0001"}, "sceneId": "scene0000_00", "segIndices": seg})
+    groups = [
+        {"id": 0, "objectId": 0, "label": "wall", "segments": [7]},
+        {"id": 1, "objectId": 1, "label": "chair", "segments": [3, 11]},
+        {"id": 2, "objectId": 2, "label": "trash can", "segments": [20]},
+        {"id": 3, "objectId": 3, "label": "desk", "segments": [5, 999]},  # 999: no such segment
+        {"id": 4, "objectId": 4, "label": "bed", "segments": [9]},  # NYU40 bed: not our class
+        {"id": 5, "objectId": 5, "label": "mystery", "segments": [8]},  # not in the label map
+        {"id": 6, "objectId": 6, "label": "floor", "segments": []},
+    ]
+    agg = _write(tmp_path, "scene.aggregation.json", {"sceneId": "scene0000_00", "segGroups": groups})
+    seg_ids = read_segments(segs, num_vertices=len(seg))
+    assert seg_ids.dtype == np.int64 and seg_ids.tolist() == seg
+    objs = read_aggregation(agg)
+    assert [o.object_id for o in objs] == list(range(7)) and objs[1].segments.tolist() == [3, 11]
+    sem, inst = instance_labels(seg_ids, objs, lm)
+    assert sem.dtype == inst.dtype == np.int64
+    v, c, t, tb = _id("void"), _id("chair"), _id("table"), _id("trashbin")
+    np.testing.assert_array_equal(sem, [_id("wall"), _id("wall"), c, c, c, tb, tb, t, v, v, v])
+    np.testing.assert_array_equal(inst, [0, 0, 2, 2, 2, 3, 3, 4, 0, 0, 0])
+
+
+def test_class_rule():
+    assert scannet_class_id("cabinet", 3) == _id("cabinet")
+    assert scannet_class_id("sofa", 6) == _id("sofa")
+    assert scannet_class_id("table", 7) == _id("table")
+    assert scannet_class_id("bookshelf", 10) == _id("bookshelf")
+    assert scannet_class_id("tv", 25) == _id("display")
+    assert scannet_class_id("computer monitor", 40) == _id("display")
+    assert scannet_class_id("bathtub", 36) == _id("bathtub")
+    assert scannet_class_id(" Trash Can ", None) == _id("trashbin")
+    assert scannet_class_id("box", 29) == _id("void")
+    assert scannet_class_id(None, None) == _id("void")
+
+
+@pytest.mark.parametrize(
+    "name, content, match",
+    [
+        ("a.segs.json", {"sceneId": "x"}, "segIndices"),
+        ("b.segs.json", {"segIndices": [1, "a"]}, "segIndices"),
+        ("c.segs.json", {"segIndices": [1, -2]}, "segIndices"),
+        ("d.segs.json", "{not json", "not valid JSON"),
+        ("e.aggregation.json", {"sceneId": "x"}, "segGroups"),
+        ("f.aggregation.json", {"segGroups": [{"objectId": 0, "segments": [1]}]}, "label"),
+        ("g.aggregation.json", {"segGroups": [{"objectId": 0, "label": "a", "segments": 5}]}, "segments"),
+        ("h.aggregation.json", {"segGroups": [{"objectId": 0, "label": "a", "segments": []}] * 2}, "repeated"),
+        ("i.aggregation.json", {"segGroups": [{"objectId": "0", "label": "a", "segments": []}]}, "objectId"),
+    ],
+)
+def test_bad_json_names_file_and_key(tmp_path, name, content, match):
+    p = _write(tmp_path, name, content)
+    reader = read_segments if name.endswith("segs.json") else read_aggregation
+    with pytest.raises(ScanNetFormatError, match=match) as e:
+        reader(p)
+    assert str(p) in str(e.value)
+
+
+def test_bad_label_map_and_lengths(tmp_path):
+    p = _write(tmp_path, "l.tsv", "id\tcategory\n1\tchair\n")
+    with pytest.raises(ScanNetFormatError, match="raw_category") as e:
+        read_label_map(p)
+    assert str(p) in str(e.value)
+    p = _write(tmp_path, "dup.tsv", "raw_category\tnyu40id\nchair\t5\nchair\t6\n")
+    with pytest.raises(ScanNetFormatError, match="conflicts"):
+        read_label_map(p)
+    segs = _write(tmp_path, "s.segs.json", {"segIndices": [0, 1, 2]})
+    with pytest.raises(ScanNetFormatError, match="length"):
+        read_segments(segs, num_vertices=4)
+    with pytest.raises(ValueError, match="seg_ids"):
+        instance_labels(np.zeros((2, 2), np.int64), [], {})
