@@ -81,6 +81,7 @@ __all__ = [
     "RoomSamplingError",
     "sample_room",
     "build_room",
+    "coloured_box",
     "front_direction",
     "ROOM_SIZE_RANGE",
     "WALL_HEIGHT_RANGE",
@@ -268,7 +269,8 @@ class SceneSpec:
 
 
 # --- building -------------------------------------------------------------------------------------------
-def _box(lower, upper, rgb) -> trimesh.Trimesh:
+def coloured_box(lower, upper, rgb) -> trimesh.Trimesh:
+    """A closed box spanning [lower, upper] (metres) with uniform uint8 RGBA vertex colour ``rgb``."""
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     mesh = trimesh.creation.box(extents=upper - lower)
     mesh.apply_translation((lower + upper) / 2)
@@ -290,13 +292,13 @@ def build_room(spec: SceneSpec) -> list[SceneObject]:
     if not isinstance(spec, SceneSpec):
         raise TypeError(f"spec must be a SceneSpec, got {type(spec).__name__}")
     (sx, sy), sz, t = spec.size, spec.height, WALL_THICKNESS
-    floor = _box((-t, -t, -t), (sx + t, sy + t, 0.0), spec.floor_colour)
+    floor = coloured_box((-t, -t, -t), (sx + t, sy + t, 0.0), spec.floor_colour)
     x_wall = tuple(int(round(c * _X_WALL_SHADE)) for c in spec.wall_colour)
     walls = trimesh.util.concatenate([
-        _box((-t, -t, 0.0), (0.0, sy + t, sz), x_wall),
-        _box((sx, -t, 0.0), (sx + t, sy + t, sz), x_wall),
-        _box((0.0, -t, 0.0), (sx, 0.0, sz), spec.wall_colour),
-        _box((0.0, sy, 0.0), (sx, sy + t, sz), spec.wall_colour),
+        coloured_box((-t, -t, 0.0), (0.0, sy + t, sz), x_wall),
+        coloured_box((sx, -t, 0.0), (sx + t, sy + t, sz), x_wall),
+        coloured_box((0.0, -t, 0.0), (sx, 0.0, sz), spec.wall_colour),
+        coloured_box((0.0, sy, 0.0), (sx, sy + t, sz), spec.wall_colour),
     ])
     scene = [SceneObject("floor", 0, floor), SceneObject("wall", 0, walls)]
     scene += [SceneObject(obj.class_name, i + 1, build_furniture(obj)) for i, obj in enumerate(spec.objects)]
