@@ -1,0 +1,505 @@
+"""Training data preparation: frame pairs for Contrastive Scene Contexts, and training chunks.
+
+Two recipes of the dissertation turn a :class:`~priors3d.data.scan.Scan` into training samples:
+
+**Frame pairs (Section 5.6).** Contrastive Scene Contexts pre-trains on pairs of partial views of the
+same room. Each frame's depth is back-projected and moved into world coordinates; a pair of frames is
+kept when enough of their points lie on the same surface, i.e. when at least ``min_overlap`` (30% in the
+dissertation) of the points of one frame find a point of the other within a small distance (2.5 cm in
+the dissertation). The matched points are the pair's correspondences, the positives of the contrastive
+loss. :func:`overlap_ratios`, :func:`correspondences`, :func:`frame_pairs` and :func:`scan_frame_pairs`
+implement this; :func:`pair_threshold` scales the distance with the point spacing.
+
+**Training chunks (Section 4.5.1).** 3D-SIS and RevealNet train on random crops of fixed physical size
+(4.5 m x 4.5 m in the floor plane, the full height here), keep only the objects with at least 50% of their
+complete geometry inside the crop, and attach at most 5 RGB-D frames, chosen greedily so that they see
+as much of the crop's object geometry as possible. :func:`coverage_matrix`, :func:`frame_coverage`,
+:func:`select_frames`, :func:`make_chunk`, :func:`chunk_window` and :func:`random_chunk` implement this.
+
+Everything runs on numpy / scipy on the CPU, vectorised over points and voxels (the only Python loops are
+over frames and frame pairs).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry.camera import invert_pose, project_points, transform_points
+from ..geometry.grid import VoxelGrid
+from .scan import Scan
+
+__all__ = [
+    "DISSERTATION_PAIR_THRESHOLD_M",
+    "DISSERTATION_POINT_SPACING_M",
+    "MIN_OVERLAP",
+    "CHUNK_SIZE_M",
+    "MAX_CHUNK_FRAMES",
+    "FramePair",
+    "pair_threshold",
+    "overlap_ratios",
+    "correspondences",
+    "frame_pairs",
+    "scan_frame_pairs",
+    "coverage_matrix",
+    "frame_coverage",
+    "select_frames",
+    "make_chunk",
+    "chunk_window",
+    "random_chunk",
+]
+
+#: Matching distance of Section 5.6 (2.5 cm) ...
+DISSERTATION_PAIR_THRESHOLD_M = 0.025
+#: ... used on point clouds quantised at 2 cm.
+DISSERTATION_POINT_SPACING_M = 0.02
+#: Least share of matched points for a frame pair to be kept (Section 5.6: "at least 30% overlaps").
+MIN_OVERLAP = 0.3
+#: Physical chunk size (x, y, z) in metres; Section 4.5.1 uses 4.5 m x 4.5 m in the floor plane
+#: (and 2.25 m in height); None keeps the scan's full extent along that axis.
+CHUNK_SIZE_M = (4.5, 4.5, None)
+#: At most this many RGB-D frames per training chunk (Section 4.5.1).
+MAX_CHUNK_FRAMES = 5
+
+
+# --- validation helpers ---------------------------------------------------------------------------
+def _positive(name: str, value) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} must be a positive number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value!r} must be a positive finite number")
+    return value
+
+
+def _fraction(name: str, value, low_open: bool = False) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} must be a number in [0, 1]") from None
+    if not (0.0 <= value <= 1.0) or (low_open and value == 0.0):
+        raise ValueError(f"{name}={value!r} must lie in {'(0, 1]' if low_open else '[0, 1]'}")
+    return value
+
+
+def _count(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"{name}={value!r} must be a non-negative integer")
+    return int(value)
+
+
+def _cloud(name: str, points) -> np.ndarray:
+    if hasattr(points, "detach"):  # torch tensor
+        points = points.detach().cpu().numpy()
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an (N, 3) array of numbers, got {type(points).__name__}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+# --- frame pairs (Section 5.6) ------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class FramePair:
+    """Two overlapping frames of one scan, a training sample of Contrastive Scene Contexts (Section 5.6).
+
+    Attributes:
+        i, j: frame indices, ``i < j``.
+        overlap: max(share of frame i's points matched in frame j, share of frame j's points matched in
+            frame i), in [0, 1]; see :func:`overlap_ratios`.
+        correspondences: (K, 2) int64; row ``(a, b)`` says that point ``a`` of frame i has point ``b`` of
+            frame j as its nearest neighbour, at most the matching threshold away. Each point of frame i
+            appears at most once; K = number of matched points of frame i.
+    """
+
+    i: int
+    j: int
+    overlap: float
+    correspondences: np.ndarray
+
+
+def pair_threshold(voxel_size: float) -> float:
+    """Matching distance (metres) for frame pairs whose point clouds are spaced ``voxel_size`` apart.
+
+    Section 5.6 matches points within 2.5 cm on clouds quantised at 2 cm, i.e. at 1.25 point spacings.
+    We keep that ratio: ``pair_threshold(v) = 0.025 * v / 0.02 = 1.25 * v``. The reason to scale is that
+    two views of one surface, each sampled at spacing v, place their points up to about v apart even
+    where they see exactly the same surface; a fixed 2.5 cm on 5 cm synthetic voxels would call most of
+    a truly shared surface "not overlapping", while on 1 cm clouds it would match points across small
+    gaps. A threshold of a little more than one spacing means "the same surface element". (The public
+    PointContrast preprocessing uses the same idea: 1.5 x its 5 cm downsampling voxel.)
+
+    Args:
+        voxel_size: point spacing in metres (> 0), e.g. the scan's ``grid.voxel_size`` when the frame
+            clouds are quantised at the grid resolution.
+    Returns:
+        threshold in metres (float); ``pair_threshold(0.02) == 0.025``.
+    """
+    voxel_size = _positive("voxel_size", voxel_size)
+    return DISSERTATION_PAIR_THRESHOLD_M * voxel_size / DISSERTATION_POINT_SPACING_M
+
+
+def _nearest_within(tree: cKDTree, query: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each query point: (matched (N,) bool, index (N,) int64 of its nearest tree point, -1 if none
+    within ``threshold``; the threshold is inclusive)."""
+    if len(query) == 0 or tree.n == 0:
+        return np.zeros(len(query), bool), np.full(len(query), -1, np.int64)
+    # cKDTree only reports neighbours within distance_upper_bound; nudge it up by one ulp so a point at
+    # exactly ``threshold`` is found, then apply the inclusive test ourselves.
+    dist, idx = tree.query(query, k=1, distance_upper_bound=float(np.nextafter(threshold, np.inf)))
+    matched = dist <= threshold
+    return matched, np.where(matched, idx, -1).astype(np.int64)
+
+
+def overlap_ratios(points_a, points_b, threshold_m: float) -> tuple[float, float]:
+    """Shares of two point clouds that lie on their common surface (Section 5.6).
+
+    Args:
+        points_a: (Na, 3) world points of one frame (float).
+        points_b: (Nb, 3) world points of another frame.
+        threshold_m: matching distance in metres (> 0, inclusive).
+    Returns:
+        (share_a, share_b): share_a = (number of points of A with a point of B within ``threshold_m``) /
+        Na, share_b the same with A and B swapped; 0.0 for an empty cloud. The two differ when the
+        clouds have different densities or extents; :func:`frame_pairs` scores a pair with the larger.
+    """
+    a, b = _cloud("points_a", points_a), _cloud("points_b", points_b)
+    threshold_m = _positive("threshold_m", threshold_m)
+    ta, tb = cKDTree(a), cKDTree(b)
+    ma, _ = _nearest_within(tb, a, threshold_m)
+    mb, _ = _nearest_within(ta, b, threshold_m)
+    return (float(ma.mean()) if len(a) else 0.0), (float(mb.mean()) if len(b) else 0.0)
+
+
+def correspondences(points_a, points_b, threshold_m: float) -> np.ndarray:
+    """Point correspondences between two frames, as Section 5.6 stores them.
+
+    For each point of A, its nearest neighbour in B, kept when it is at most ``threshold_m`` away.
+
+    Args:
+        points_a: (Na, 3) world points; points_b: (Nb, 3) world points; threshold_m: metres (> 0).
+    Returns:
+        (K, 2) int64 rows ``(index into A, index into B)``, sorted by the A index; K <= Na.
+    """
+    a, b = _cloud("points_a", points_a), _cloud("points_b", points_b)
+    threshold_m = _positive("threshold_m", threshold_m)
+    matched, idx = _nearest_within(cKDTree(b), a, threshold_m)
+    rows = np.nonzero(matched)[0]
+    return np.stack([rows, idx[rows]], 1).astype(np.int64).reshape(-1, 2)
+
+
+def frame_pairs(points_per_frame: Sequence, threshold_m: float, min_overlap: float = MIN_OVERLAP) -> list[FramePair]:
+    """All overlapping frame pairs of a scan, with their correspondences (Section 5.6).
+
+    For every pair ``i < j`` the overlap is ``max(share_i, share_j)`` of :func:`overlap_ratios`: the share
+    of frame i's points that have a point of frame j within ``threshold_m``, or the other way round,
+    whichever is larger (as the public PointContrast preprocessing does). Taking the larger direction
+    keeps a pair in which a close-up view lies entirely inside a wide view, even though the wide view
+    shares only a small part of its points. Pairs with ``overlap >= min_overlap`` (and > 0) are kept. Frames with
+    no points never pair. Pairs whose bounding boxes (grown by the threshold) are disjoint are skipped
+    without a search.
+
+    Args:
+        points_per_frame: sequence of N arrays, each (N_i, 3) float world points (metres) of one frame.
+        threshold_m: matching distance in metres (> 0, inclusive); see :func:`pair_threshold`.
+        min_overlap: least overlap in [0, 1] (default 0.3, "at least 30% overlaps").
+    Returns:
+        list of :class:`FramePair`, ordered by (i, j); each pair's correspondences run from frame i to
+        frame j (see :func:`correspondences`).
+    """
+    if isinstance(points_per_frame, np.ndarray) or not isinstance(points_per_frame, Sequence):
+        raise ValueError("points_per_frame must be a list (or tuple) of (N_i, 3) arrays, one per frame, "
+                         f"got {type(points_per_frame).__name__}")
+    clouds = [_cloud(f"points_per_frame[{n}]", p) for n, p in enumerate(points_per_frame)]
+    threshold_m = _positive("threshold_m", threshold_m)
+    min_overlap = _fraction("min_overlap", min_overlap)
+    trees = [cKDTree(c) for c in clouds]
+    lows = [c.min(0) - threshold_m if len(c) else None for c in clouds]
+    highs = [c.max(0) + threshold_m if len(c) else None for c in clouds]
+    pairs = []
+    for i in range(len(clouds)):
+        if not len(clouds[i]):
+            continue
+        for j in range(i + 1, len(clouds)):
+            if not len(clouds[j]) or (lows[i] > highs[j]).any() or (lows[j] > highs[i]).any():
+                continue
+            mi, idx_i = _nearest_within(trees[j], clouds[i], threshold_m)
+            mj, _ = _nearest_within(trees[i], clouds[j], threshold_m)
+            overlap = max(float(mi.mean()), float(mj.mean()))
+            if overlap < min_overlap or overlap == 0.0:
+                continue
+            rows = np.nonzero(mi)[0]
+            corr = np.stack([rows, idx_i[rows]], 1).astype(np.int64).reshape(-1, 2)
+            pairs.append(FramePair(i, j, overlap, corr))
+    return pairs
+
+
+def scan_frame_pairs(scan: Scan, threshold_m: float | None = None, min_overlap: float = MIN_OVERLAP) -> list[FramePair]:
+    """:func:`frame_pairs` on the scan's per-frame point clouds (``scan.frame_points(n)``, Section 5.6).
+
+    Args:
+        scan: a :class:`Scan` with ``points`` / ``point_offsets``.
+        threshold_m: matching distance in metres; default ``pair_threshold(scan.grid.voxel_size)``, which
+            assumes the frame clouds are quantised at about the grid's voxel size. Pass it explicitly for
+            denser or sparser clouds.
+        min_overlap: least overlap in [0, 1] (default 0.3).
+    Returns:
+        list of :class:`FramePair`; correspondence indices point into ``scan.frame_points(i)`` and
+        ``scan.frame_points(j)``.
+    """
+    if not isinstance(scan, Scan):
+        raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
+    if scan.points is None:
+        raise ValueError(f"scan {scan.name!r} carries no per-frame point clouds (points is None)")
+    if threshold_m is None:
+        threshold_m = pair_threshold(scan.grid.voxel_size)
+    return frame_pairs([scan.frame_points(n) for n in range(scan.num_frames)], threshold_m, min_overlap)
+
+
+# --- frame coverage and greedy selection (Section 4.5.1) ------------------------------------------------
+def _voxel_mask(scan: Scan, voxel_mask) -> np.ndarray:
+    if hasattr(voxel_mask, "detach"):
+        voxel_mask = voxel_mask.detach().cpu().numpy()
+    mask = np.asarray(voxel_mask)
+    if mask.shape != tuple(scan.grid.shape):
+        raise ValueError(f"voxel_mask must have the grid's shape {tuple(scan.grid.shape)}, got {mask.shape}")
+    if mask.dtype != np.bool_:
+        raise ValueError(f"voxel_mask must be a bool array, got dtype {mask.dtype}")
+    return mask
+
+
+def coverage_matrix(scan: Scan, voxel_mask, depth_tolerance: float | None = None) -> np.ndarray:
+    """Which frame sees which voxel of a mask: the voxel-to-pixel coverage of Section 4.5.1.
+
+    Voxel ``v`` (its centre) counts as seen by frame ``n`` when it lies in front of the camera
+    (camera-frame z > 0), projects inside the image (pixel ``floor(u + 0.5), floor(v + 0.5)``, pixel
+    centres at integers, as :mod:`priors3d.geometry.camera`), that pixel has a depth measurement, and the
+    voxel's depth agrees with it: ``|z_voxel - depth| <= depth_tolerance``. A voxel behind the measured
+    surface is occluded; one clearly in front of it lies in observed free space; neither counts.
+
+    Args:
+        scan: a :class:`Scan` with N frames (``depth`` (N, H, W), ``poses``, ``intrinsics``).
+        voxel_mask: (X, Y, Z) bool on ``scan.grid``, e.g. the union of the complete object masks.
+        depth_tolerance: metres (> 0); default one voxel edge, ``scan.grid.voxel_size``: a surface voxel's
+            centre lies within half a voxel diagonal (0.87 voxels) of the surface it contains.
+    Returns:
+        (N, V) bool, V = ``voxel_mask.sum()``, columns in the order of ``np.argwhere(voxel_mask)``.
+    """
+    if not isinstance(scan, Scan):
+        raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
+    mask = _voxel_mask(scan, voxel_mask)
+    tol = scan.grid.voxel_size if depth_tolerance is None else _positive("depth_tolerance", depth_tolerance)
+    idx = np.argwhere(mask)
+    N, H, W = scan.depth.shape
+    seen = np.zeros((N, len(idx)), dtype=bool)
+    if N == 0 or len(idx) == 0:
+        return seen
+    centres = scan.grid.index_centers(idx)
+    K = scan.intrinsics
+    for n in range(N):
+        cam = transform_points(centres, invert_pose(scan.poses[n]))
+        front = cam[:, 2] > 0
+        z = cam[front, 2]
+        uv, _ = project_points(cam[front], K)
+        u = np.floor(uv[:, 0] + 0.5)
+        v = np.floor(uv[:, 1] + 0.5)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        d = np.zeros(len(z), np.float64)
+        d[inside] = scan.depth[n, v[inside].astype(np.int64), u[inside].astype(np.int64)]
+        valid = inside & np.isfinite(d) & (d > 0)
+        ok = np.zeros(len(z), bool)
+        ok[valid] = np.abs(z[valid] - d[valid]) <= tol
+        seen[n, np.nonzero(front)[0]] = ok
+    return seen
+
+
+def frame_coverage(scan: Scan, voxel_mask, depth_tolerance: float | None = None) -> np.ndarray:
+    """Number of mask voxels each frame sees (Section 4.5.1); see :func:`coverage_matrix` for the rule.
+
+    Args:
+        scan: a :class:`Scan` with N frames; voxel_mask: (X, Y, Z) bool on ``scan.grid``;
+        depth_tolerance: metres, default ``scan.grid.voxel_size``.
+    Returns:
+        (N,) int64 counts.
+    """
+    return coverage_matrix(scan, voxel_mask, depth_tolerance).sum(1).astype(np.int64)
+
+
+def _greedy(seen: np.ndarray, max_frames: int) -> np.ndarray:
+    covered = np.zeros(seen.shape[1], bool)
+    picked = []
+    while len(picked) < max_frames and seen.shape[0]:
+        gains = (seen & ~covered).sum(1)
+        best = int(np.argmax(gains))  # ties: the lowest frame index
+        if gains[best] == 0:
+            break
+        picked.append(best)
+        covered |= seen[best]
+    return np.asarray(picked, dtype=np.int64)
+
+
+def select_frames(scan: Scan, voxel_mask, max_frames: int = MAX_CHUNK_FRAMES,
+                  depth_tolerance: float | None = None) -> np.ndarray:
+    """Greedy choice of at most ``max_frames`` frames that together see the most mask voxels (Section 4.5.1).
+
+    Repeatedly picks the frame that sees the most voxels not yet seen by the frames picked so far (ties go
+    to the lower frame index), and stops after ``max_frames`` picks or when no frame adds a voxel. This is
+    the standard greedy approximation of maximum coverage. Each voxel of the mask weighs the same, so a big
+    object counts more than a small one (the dissertation speaks of the "average voxel-to-pixel coverage
+    of the instances" without defining the average further).
+
+    Args:
+        scan: a :class:`Scan` with N frames; voxel_mask: (X, Y, Z) bool on ``scan.grid``;
+        max_frames: non-negative int (default 5); depth_tolerance: see :func:`coverage_matrix`.
+    Returns:
+        (K,) int64 frame indices in the order they were picked (most informative first), K <= max_frames;
+        empty when the mask is empty or no frame sees it.
+    """
+    max_frames = _count("max_frames", max_frames)
+    return _greedy(coverage_matrix(scan, voxel_mask, depth_tolerance), max_frames)
+
+
+# --- training chunks (Section 4.5.1) -----------------------------------------------------------------------
+def _chunk_target(chunk: Scan) -> tuple[np.ndarray, str]:
+    """Voxels the chunk's frames should see: its objects' complete geometry, else its observed surface."""
+    target = np.zeros(chunk.grid.shape, bool)
+    for i in range(chunk.num_instances):
+        target |= chunk.complete_mask(i)
+    if target.any():
+        return target, "objects"
+    surface = (chunk.weight > 0) & (np.abs(chunk.tsdf) <= 1.0)  # TSDF in voxel units
+    return surface, "surface" if surface.any() else "none"
+
+
+def make_chunk(scan: Scan, start, stop, min_fraction: float = 0.5, max_frames: int = MAX_CHUNK_FRAMES,
+               depth_tolerance: float | None = None) -> Scan:
+    """The training chunk of ``scan`` on voxel window [start, stop), with its frames (Section 4.5.1).
+
+    1. :meth:`Scan.crop` cuts the volumes and applies the 50% rule: an instance stays when at least
+       ``min_fraction`` of its complete voxels lie inside the window (renumbered 1..M'); boxes stay amodal.
+    2. :func:`select_frames` picks at most ``max_frames`` frames that see the most voxels of the union
+       of the kept instances' complete masks (cut to the chunk). A chunk without kept instances uses its
+       observed surface voxels (weight > 0, |tsdf| <= 1 voxel) instead, so it still gets images; a chunk
+       with neither gets no frames.
+    3. Only the picked frames are kept, in pick order (most informative first, so ``chunk.depth[:k]``
+       gives the best k views, e.g. the 1 / 3 / 5-view variants of Table 3.1): their depth, colour, pose
+       and whole per-frame point cloud (not cut to the chunk: the images are whole images too).
+       ``intrinsics`` are kept.
+
+    Args:
+        scan: the :class:`Scan` to cut; start, stop: (3,) voxel indices, as :meth:`VoxelGrid.crop`;
+        min_fraction: in (0, 1], default 0.5; max_frames: non-negative int, default 5;
+        depth_tolerance: metres, see :func:`coverage_matrix`.
+    Returns:
+        a new :class:`Scan` on ``scan.grid.crop(start, stop)`` (same voxel size), with ``meta["crop"]`` (from
+        :meth:`Scan.crop`) and ``meta["chunk"] = {"frames": original indices of the kept frames,
+        "frame_target": "objects" | "surface" | "none"}``.
+    """
+    if not isinstance(scan, Scan):
+        raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
+    max_frames = _count("max_frames", max_frames)
+    _fraction("min_fraction", min_fraction, low_open=True)
+    chunk = scan.crop(start, stop, min_fraction=min_fraction)
+    target, kind = _chunk_target(chunk)
+    frames = select_frames(chunk, target, max_frames, depth_tolerance)
+    meta = copy.deepcopy(chunk.meta)
+    meta["chunk"] = {"frames": frames.tolist(), "frame_target": kind}
+    points = offsets = None
+    if scan.points is not None:
+        clouds = [scan.frame_points(int(n)) for n in frames]
+        points = np.concatenate(clouds + [np.zeros((0, 3), np.float32)]).astype(np.float32)
+        offsets = np.concatenate([[0], np.cumsum([len(c) for c in clouds], dtype=np.int64)]).astype(np.int64)
+    return dataclasses.replace(
+        chunk, depth=scan.depth[frames].copy(), color=scan.color[frames].copy(),
+        poses=scan.poses[frames].copy(), points=points, point_offsets=offsets, meta=meta)
+
+
+def _size_voxels(grid: VoxelGrid, size_m) -> np.ndarray:
+    try:
+        sizes = list(size_m)
+    except TypeError:
+        raise ValueError(f"size_m={size_m!r} must be 3 sizes in metres (x, y, z), each a number or None") from None
+    if len(sizes) != 3:
+        raise ValueError(f"size_m={size_m!r} must hold 3 sizes (x, y, z), got {len(sizes)}")
+    voxels = np.asarray(grid.shape, dtype=np.int64).copy()
+    for axis, s in enumerate(sizes):
+        if s is None:
+            continue
+        if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(s) or s <= 0:
+            raise ValueError(f"size_m={size_m!r}: entry {axis} must be a positive finite number of metres or None")
+        n = int(math.floor(s / grid.voxel_size + 0.5))
+        if n < 1:
+            raise ValueError(f"size_m={size_m!r}: entry {axis} ({s} m) is less than half a voxel "
+                             f"({grid.voxel_size} m)")
+        voxels[axis] = min(n, voxels[axis])
+    return voxels
+
+
+def chunk_window(grid: VoxelGrid, size_m=CHUNK_SIZE_M, *, rng) -> tuple[np.ndarray, np.ndarray]:
+    """A uniformly random voxel window of a fixed physical size inside ``grid`` (Section 4.5.1).
+
+    Each size is rounded to whole voxels (``round(size / voxel_size)``); None, or a size larger than the
+    grid, gives the grid's full extent along that axis. The window's start is uniform over all positions
+    that keep it inside the grid, per axis (one ``rng.integers`` draw of 3 numbers).
+
+    Args:
+        grid: the scan's :class:`VoxelGrid`; size_m: (x, y, z) metres or None (default (4.5, 4.5, None));
+        rng: an int seed or a ``numpy.random.Generator``.
+    Returns:
+        (start, stop): two (3,) int64 voxel indices, as :meth:`VoxelGrid.crop` takes them.
+    """
+    if not isinstance(grid, VoxelGrid):
+        raise ValueError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    size = _size_voxels(grid, size_m)
+    rng = _generator(rng)
+    start = rng.integers(0, np.asarray(grid.shape, dtype=np.int64) - size + 1).astype(np.int64)
+    return start, start + size
+
+
+def _generator(rng) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng >= 0:
+        return np.random.default_rng(int(rng))
+    raise ValueError(f"rng={rng!r} must be a non-negative int seed or a numpy.random.Generator")
+
+
+def random_chunk(scan: Scan, size_m=CHUNK_SIZE_M, *, rng, min_fraction: float = 0.5,
+                 max_frames: int = MAX_CHUNK_FRAMES, depth_tolerance: float | None = None) -> Scan:
+    """A random training chunk of ``scan`` (Section 4.5.1): :func:`chunk_window` then :func:`make_chunk`.
+
+    The dissertation trains on random 4.5 m x 4.5 m crops (and 2.25 m high; here the default keeps the
+    full room height, z up) with at most 5 greedily chosen images, keeping only objects with 50% of their
+    complete geometry inside. The window is drawn uniformly (not biased towards objects), so a chunk may
+    hold no object; its frames then cover its observed surface (see :func:`make_chunk`).
+
+    Args:
+        scan: the :class:`Scan` to cut.
+        size_m: (x, y, z) sizes in metres, each positive or None (full extent); sizes beyond the scan are
+            clipped to it. Default (4.5, 4.5, None).
+        rng: an int seed or a ``numpy.random.Generator`` (required, keyword): same seed, same chunk.
+        min_fraction, max_frames, depth_tolerance: as :func:`make_chunk`.
+    Returns:
+        a :class:`Scan` on ``scan.grid.crop(start, stop)``; ``meta["crop"]`` holds the window and
+        ``meta["chunk"]`` the kept frames and ``size_m``.
+    """
+    if not isinstance(scan, Scan):
+        raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
+    start, stop = chunk_window(scan.grid, size_m, rng=rng)
+    chunk = make_chunk(scan, start, stop, min_fraction=min_fraction, max_frames=max_frames,
+                       depth_tolerance=depth_tolerance)
+    meta = copy.deepcopy(chunk.meta)
+    meta["chunk"]["size_m"] = [None if s is None else float(s) for s in size_m]
+    return dataclasses.replace(chunk, meta=meta)
