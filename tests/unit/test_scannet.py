@@ -359,3 +359,193 @@ def test_bad_label_map_and_lengths(tmp_path):
         read_segments(segs, num_vertices=4)
     with pytest.raises(ValueError, match="seg_ids"):
         instance_labels(np.zeros((2, 2), np.int64), [], {})
+
+
+# ----------------------------------------------------------------------------------------------------
+# scan_from_scannet on a tiny fake scene: a floor and two boxes (a chair and a table)
+# ----------------------------------------------------------------------------------------------------
+
+SCENE = "scene0999_00"
+CHAIR_BOX = np.array([0.8, 1.2, 0.0, 1.3, 1.7, 0.8])
+TABLE_BOX = np.array([1.8, 1.1, 0.0, 2.7, 1.8, 0.7])
+FAKE_VOXEL = 0.1
+INVALID_FRAME = 2  # its pose is -inf (lost tracking)
+FAKE_FRAMES = 6
+
+
+def _box_mesh(b, subdivisions=4):
+    import trimesh
+
+    m = trimesh.creation.box(extents=b[3:] - b[:3])
+    m.apply_translation((b[3:] + b[:3]) / 2)
+    for _ in range(subdivisions):  # dense vertices, as ScanNet's meshes have
+        m = m.subdivide()
+    return m
+
+
+def _floor_mesh(size=3.0, step=0.1):
+    import trimesh
+
+    n = int(round(size / step)) + 1
+    xs = np.linspace(0, size, n)
+    xx, yy = np.meshgrid(xs, xs, indexing="ij")
+    verts = np.stack([xx.ravel(), yy.ravel(), np.zeros(n * n)], 1)
+    i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
+    a, b, c, d = i.ravel(), i.ravel() + n, i.ravel() + n + 1, i.ravel() + 1
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return trimesh.Trimesh(verts, faces, process=False)
+
+
+@pytest.fixture(scope="module")
+def fake_scene(tmp_path_factory):
+    import trimesh
+    from priors3d.geometry import look_at
+    from priors3d.synth.scanner import MeshScene, kinect_intrinsics
+
+    root = tmp_path_factory.mktemp("scannet")
+    scene_dir = root / SCENE
+    scene_dir.mkdir()
+    parts = [_floor_mesh(), _box_mesh(CHAIR_BOX), _box_mesh(TABLE_BOX)]
+    mesh = trimesh.util.concatenate(parts)
+    counts = [len(p.vertices) for p in parts]
+    rgb = np.concatenate([np.tile(c, (n, 1)) for c, n in zip([[120, 120, 120, 255], [200, 40, 40, 255],
+                                                               [40, 40, 200, 255]], counts)]).astype(np.uint8)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgb)
+    mesh.export(scene_dir / f"{SCENE}_vh_clean_2.ply", file_type="ply")
+    seg = np.concatenate([np.full(n, s) for s, n in zip([11, 205, 37], counts)])
+    (scene_dir / f"{SCENE}_vh_clean_2.0.010000.segs.json").write_text(
+        json.dumps({"sceneId": SCENE, "segIndices": seg.tolist()}))
+    groups = [{"objectId": 0, "label": "table", "segments": [37]},
+              {"objectId": 1, "label": "floor", "segments": [11]},
+              {"objectId": 2, "label": "chair", "segments": [205]}]
+    (scene_dir / f"{SCENE}.aggregation.json").write_text(json.dumps({"sceneId": SCENE, "segGroups": groups}))
+    (root / "scannetv2-labels.combined.tsv").write_text(  # in the parent folder, as in the release
+        "id\traw_category\tcategory\tcount\tnyu40id\tnyu40class\n"
+        "1\tchair\tchair\t10\t5\tchair\n2\ttable\ttable\t10\t7\ttable\n3\tfloor\tfloor\t10\t2\tfloor\n")
+    # frames: depth 64 x 48 (the Kinect focal length), colour 96 x 72 with another principal point
+    wd, hd, wc, hc = 64, 48, 96, 72
+    Kd = kinect_intrinsics(wd, hd)
+    Kc = kinect_intrinsics(wc, hc)
+    Kc[0, 2] += 1.0
+    target = np.array([1.75, 1.45, 0.35])
+    poses, depth, color = [], [], []
+    scene = MeshScene(mesh)
+    for i, a in enumerate(np.linspace(-2.0, 2.0, FAKE_FRAMES)):  # an arc in front of the boxes
+        eye = target + np.array([2.2 * np.sin(a) * 0.6, -2.2 * np.cos(a * 0.5), 1.2])
+        T = look_at(eye, target)
+        poses.append(T)
+        depth.append(scene.render(Kd, T, wd, hd)["depth"])
+        color.append(scene.render(Kc, T, wc, hc)["color"])
+    poses = np.stack(poses)
+    poses[INVALID_FRAME] = -np.inf
+    raw_depth = np.rint(np.stack(depth) * 1000).astype(np.uint16)  # millimetres, as ScanNet
+    write_sens(scene_dir / f"{SCENE}.sens", np.stack(color), raw_depth, poses, Kc, Kd)
+    return dict(dir=scene_dir, root=root, Kd=Kd, poses=poses)
+
+
+@pytest.fixture(scope="module")
+def fake_scan(fake_scene):
+    from priors3d.data.scannet import scan_from_scannet
+
+    return scan_from_scannet(fake_scene["dir"], voxel_size=FAKE_VOXEL, frame_skip=1)
+
+
+def test_scan_from_scannet_instances_and_boxes(fake_scan):
+    scan = fake_scan.validate()
+    assert scan.name == SCENE and scan.meta["source"] == "scannet" and scan.meta["scene"] == SCENE
+    # instances renumbered 1..M in objectId order (table is object 0, chair object 2; the floor has none)
+    assert scan.instance_classes.tolist() == [_id("table"), _id("chair")]
+    assert scan.meta["source_object_ids"] == [0, 2] and scan.meta["source_labels"] == ["table", "chair"]
+    assert set(np.unique(scan.instance).tolist()) == {0, 1, 2}
+    vs = scan.grid.voxel_size
+    for i, true_box in enumerate([TABLE_BOX, CHAIR_BOX]):
+        np.testing.assert_allclose(scan.boxes[i], true_box, atol=vs)
+        visible, complete = scan.visible_mask(i), scan.complete_mask(i)
+        np.testing.assert_array_equal(visible, complete)  # no complete geometry: completeness 1
+        np.testing.assert_array_equal(complete, scan.instance == i + 1)
+        centres = scan.grid.index_centers(np.argwhere(complete))
+        assert len(centres) > 10
+        assert (centres >= scan.boxes[i, :3] - vs).all() and (centres <= scan.boxes[i, 3:] + vs).all()
+    np.testing.assert_allclose(scan.completeness, 1.0)
+    assert "1 by definition" in scan.meta["completeness"]
+
+
+def test_scan_from_scannet_surface_labels(fake_scan):
+    scan = fake_scan
+    surface = (scan.weight > 0) & (np.abs(scan.tsdf) < 1)
+    centres = scan.grid.centers()
+    lo, hi = CHAIR_BOX[:3], CHAIR_BOX[3:]
+    # voxels whose centre lies just outside a chair side face, well above the floor
+    near_chair = (((centres >= lo - 0.5 * FAKE_VOXEL) & (centres <= hi + 0.5 * FAKE_VOXEL)).all(-1)
+                  & (centres[..., 2] > 0.2) & surface)
+    assert near_chair.sum() > 5
+    assert (scan.semantic[near_chair] == _id("chair")).mean() > 0.9
+    floor_far = surface & (centres[..., 2] < 0.1) & (np.linalg.norm(centres[..., :2] - [0.3, 0.3], axis=-1) < 0.25)
+    if floor_far.any():
+        assert (scan.semantic[floor_far] == _id("floor")).all()
+    assert (scan.instance[scan.semantic == _id("floor")] == 0).all()
+    # the box faces lie exactly on voxel faces here (x = 0.8 with the origin at -0.2): every chair or
+    # table voxel must still get its instance (float32 rounding of the box must not cut it off)
+    thing = np.isin(scan.semantic, [_id("chair"), _id("table")])
+    assert thing.sum() > 20 and (scan.instance[thing] > 0).all()
+
+
+def test_scan_from_scannet_v2_aggregation_name_and_round_trip(fake_scene, fake_scan, tmp_path):
+    import shutil
+
+    from priors3d.data.scan import load_scan, save_scan
+    from priors3d.data.scannet import scan_from_scannet
+
+    scene_dir = tmp_path / SCENE
+    shutil.copytree(fake_scene["dir"], scene_dir)
+    (scene_dir / f"{SCENE}.aggregation.json").rename(scene_dir / f"{SCENE}_vh_clean.aggregation.json")
+    scan = scan_from_scannet(scene_dir, voxel_size=FAKE_VOXEL, frame_skip=1,
+                             label_map_path=fake_scene["root"] / "scannetv2-labels.combined.tsv")
+    assert scan.meta["files"]["aggregation"] == f"{SCENE}_vh_clean.aggregation.json"
+    np.testing.assert_array_equal(scan.instance, fake_scan.instance)
+    assert load_scan(save_scan(scan, tmp_path / "s.npz")).equals(scan)
+
+
+def test_scan_from_scannet_frames(fake_scene, fake_scan):
+    from priors3d.data.scannet import scan_from_scannet
+
+    scan = fake_scan
+    expected = [i for i in range(FAKE_FRAMES) if i != INVALID_FRAME]
+    assert scan.meta["frame_indices"] == expected and scan.meta["skipped_invalid_pose"] == [INVALID_FRAME]
+    assert scan.depth.shape == (len(expected), 48, 64) and scan.color.shape == (len(expected), 48, 64, 3)
+    np.testing.assert_allclose(scan.poses, fake_scene["poses"][expected], atol=1e-5)
+    np.testing.assert_allclose(scan.intrinsics, fake_scene["Kd"], rtol=1e-6)
+    assert np.isfinite(scan.poses).all()
+    assert scan.point_offsets.shape == (len(expected) + 1,) and len(scan.points) > 0
+    # resampled colour: the chair is red, the table blue, wherever the depth image sees them
+    assert scan.color.max() > 150
+
+    skip2 = scan_from_scannet(fake_scene["dir"], voxel_size=0.2, frame_skip=2, image_size=(32, 24))
+    assert skip2.meta["frame_indices"] == [0, 4] and skip2.meta["skipped_invalid_pose"] == [INVALID_FRAME]
+    assert skip2.depth.shape == (2, 24, 32)
+    np.testing.assert_allclose(skip2.intrinsics[0, 0], fake_scene["Kd"][0, 0] / 2, rtol=1e-6)
+    np.testing.assert_allclose(skip2.intrinsics[:2, 2], [15.5, 11.5], rtol=1e-6)
+    assert skip2.meta["settings"]["image_size"] == [32, 24]
+    first = scan_from_scannet(fake_scene["dir"], voxel_size=0.2, frame_skip=3, max_frames=1, name="x")
+    assert first.name == "x" and first.meta["frame_indices"] == [0]
+
+
+def test_scan_from_scannet_missing_files(fake_scene, tmp_path):
+    import shutil
+
+    from priors3d.data.scannet import scan_from_scannet
+
+    scene_dir = tmp_path / SCENE
+    shutil.copytree(fake_scene["dir"], scene_dir)
+    segs = f"{SCENE}_vh_clean_2.0.010000.segs.json"
+    (scene_dir / segs).unlink()
+    with pytest.raises(ScanNetFormatError, match=segs):
+        scan_from_scannet(scene_dir)
+    shutil.copy(fake_scene["dir"] / segs, scene_dir / segs)
+    with pytest.raises(ScanNetFormatError, match="scannetv2-labels.combined.tsv"):  # not in tmp_path
+        scan_from_scannet(scene_dir)
+    with pytest.raises(ScanNetFormatError, match="aggregation"):
+        (scene_dir / f"{SCENE}.aggregation.json").unlink()
+        scan_from_scannet(scene_dir, label_map_path=fake_scene["root"] / "scannetv2-labels.combined.tsv")
+    with pytest.raises(ValueError, match="voxel_size"):
+        scan_from_scannet(fake_scene["dir"], voxel_size=0)

@@ -17,6 +17,11 @@ What is in a ScanNet scene folder, and which function reads it:
 (:mod:`priors3d.classes`) and per-vertex instance ids; :func:`scannet_class_id` is the one rule that
 turns a ScanNet label into one of our classes (see its docstring for the mapping and the reasons).
 
+:func:`scan_from_scannet` puts all of it together: one scene folder in, one validated
+:class:`~priors3d.data.scan.Scan` out (fused TSDF, surface labels, instances, frames, point clouds),
+built the way the synthetic scans are (:mod:`priors3d.synth.build`). Because ScanNet has no complete
+object geometry (that needs Scan2CAD's CAD alignments), its complete masks equal its visible masks.
+
 ``.sens`` layout (little-endian, packed; see ScanNet's SensReader): a header (``uint32 version`` = 4,
 ``uint64`` name length + name bytes, four ``float32[16]`` row-major matrices: colour intrinsics, colour
 extrinsics, depth intrinsics, depth extrinsics, ``int32`` colour and depth compression types, ``uint32``
@@ -64,6 +69,10 @@ __all__ = [
     "RAW_CATEGORY_TO_CLASS",
     "scannet_class_id",
     "instance_labels",
+    "LABEL_MAP_NAME",
+    "ScanNetScene",
+    "scannet_scene_files",
+    "scan_from_scannet",
 ]
 
 
@@ -750,3 +759,347 @@ def instance_labels(
         semantic[mask] = sem
         instance[mask] = obj.object_id + 1 if is_thing[sem] else 0
     return semantic, instance
+
+
+# ----------------------------------------------------------------------------------------------------
+# A whole scene -> Scan
+# ----------------------------------------------------------------------------------------------------
+
+LABEL_MAP_NAME = "scannetv2-labels.combined.tsv"
+
+
+class ScanNetScene(NamedTuple):
+    """The files of one ScanNet scene folder (see :func:`scannet_scene_files`)."""
+
+    name: str
+    sens: Path
+    mesh: Path
+    segments: Path
+    aggregation: Path
+    label_map: Path
+
+
+def _need(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise ScanNetFormatError(f"{path}: missing {what} file (expected {path.name} in {path.parent})")
+    return path
+
+
+def scannet_scene_files(scene_dir, label_map_path=None) -> ScanNetScene:
+    """Locate the files of a ScanNet scene folder ``sceneXXXX_XX/`` (named after the folder).
+
+    Expected: ``<scene>.sens``, ``<scene>_vh_clean_2.ply``, ``<scene>_vh_clean_2.0.010000.segs.json``,
+    ``<scene>.aggregation.json`` (or, as in the ScanNet v2 release, ``<scene>_vh_clean.aggregation.json``)
+    and the label map ``label_map_path`` (default: ``scannetv2-labels.combined.tsv`` in the scene
+    folder, else in its parent). Raises ScanNetFormatError naming the first file that is missing.
+    """
+    scene_dir = Path(scene_dir)
+    if not scene_dir.is_dir():
+        raise ScanNetFormatError(f"{scene_dir}: missing scene folder (expected a directory sceneXXXX_XX)")
+    name = scene_dir.name
+    sens = _need(scene_dir / f"{name}.sens", "RGB-D stream")
+    mesh = _need(scene_dir / f"{name}_vh_clean_2.ply", "mesh")
+    segs = _need(scene_dir / f"{name}_vh_clean_2.0.010000.segs.json", "segments")
+    agg_candidates = [scene_dir / f"{name}.aggregation.json", scene_dir / f"{name}_vh_clean.aggregation.json"]
+    agg = next((p for p in agg_candidates if p.is_file()), None)
+    if agg is None:
+        raise ScanNetFormatError(f"{agg_candidates[0]}: missing aggregation file (expected "
+                                 f"{agg_candidates[0].name} or {agg_candidates[1].name} in {scene_dir})")
+    if label_map_path is not None:
+        label_map = _need(Path(label_map_path), "label map")
+    else:
+        candidates = [scene_dir / LABEL_MAP_NAME, scene_dir.parent / LABEL_MAP_NAME]
+        label_map = next((p for p in candidates if p.is_file()), None)
+        if label_map is None:
+            raise ScanNetFormatError(f"{candidates[0]}: missing label map file (expected {LABEL_MAP_NAME} in "
+                                     f"{scene_dir} or {scene_dir.parent}, or pass label_map_path)")
+    return ScanNetScene(name, sens, mesh, segs, agg, label_map)
+
+
+def _scaled_intrinsics(K: np.ndarray, src_size, dst_size) -> np.ndarray:
+    """Intrinsics of an image resized from ``src_size`` to ``dst_size`` ((width, height) each).
+
+    Integer pixel coordinates are pixel centres (as :func:`~priors3d.synth.scanner.kinect_intrinsics`),
+    so ``u' + 0.5 = (u + 0.5) * s``: ``f' = f s`` and ``c' = (c + 0.5) s - 0.5`` per axis."""
+    sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
+    out = K.copy()
+    out[0, 0], out[1, 1] = K[0, 0] * sx, K[1, 1] * sy
+    out[0, 2], out[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def _resize_nearest(image: np.ndarray, size) -> np.ndarray:
+    """Nearest-neighbour resize of an (H, W, ...) image to ``size`` = (width, height), pixel centres aligned."""
+    h, w = image.shape[:2]
+    rows = np.minimum(((np.arange(size[1]) + 0.5) * h / size[1]).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(size[0]) + 0.5) * w / size[0]).astype(np.int64), w - 1)
+    return image[rows[:, None], cols[None, :]]
+
+
+def _color_lookup(K_color: np.ndarray, K_out: np.ndarray, color_size, out_size):
+    """Pixel (rows, cols) of the colour image seen by each output pixel, and where it exists.
+
+    The colour and depth cameras of ScanNet share their centre and axes (identity extrinsics in the
+    released .sens files), so the two images differ only by their pinhole matrices: the output pixel
+    ``(u, v)`` looks along the ray ``K_out^-1 (u, v, 1)``, which the colour camera images at
+    ``K_color K_out^-1 (u, v, 1)``; the nearest colour pixel is taken (0 = black outside the image)."""
+    u = np.arange(out_size[0], dtype=np.float64)
+    v = np.arange(out_size[1], dtype=np.float64)
+    uc = (u - K_out[0, 2]) / K_out[0, 0] * K_color[0, 0] + K_color[0, 2]
+    vc = (v - K_out[1, 2]) / K_out[1, 1] * K_color[1, 1] + K_color[1, 2]
+    cols, rows = np.rint(uc).astype(np.int64), np.rint(vc).astype(np.int64)
+    ok_c = (cols >= 0) & (cols < color_size[0])
+    ok_r = (rows >= 0) & (rows < color_size[1])
+    return np.clip(rows, 0, color_size[1] - 1), np.clip(cols, 0, color_size[0] - 1), ok_r[:, None] & ok_c[None, :]
+
+
+def _frame_pose_ok(frame: SensFrame) -> bool:
+    if not frame.valid:
+        return False
+    from ..geometry.camera import check_pose
+
+    try:
+        check_pose(frame.cam_to_world)
+    except ValueError:
+        return False
+    return True
+
+
+def scan_from_scannet(
+    scene_dir,
+    voxel_size: float = 0.08,
+    frame_skip: int = 20,
+    max_frames: int | None = None,
+    trunc_voxels: float = 3.0,
+    image_size=None,
+    name: str | None = None,
+    *,
+    label_map_path=None,
+    margin_voxels: int = 2,
+    label_distance_voxels: float = 1.5,
+    point_frame_stride: int = 1,
+    point_voxel_size: float = 0.04,
+    device="cpu",
+):
+    """Build a :class:`~priors3d.data.scan.Scan` from a real ScanNet scene folder.
+
+    The same five steps as the synthetic scans (:mod:`priors3d.synth.build`), with ScanNet's files as
+    the source:
+
+    1. **Frames.** The ``.sens`` stream is read with ``frame_skip`` (frames 0, k, 2k, ...); frames whose
+       pose is not a finite rigid transform (ScanNet stores -inf where tracking was lost) are skipped,
+       and at most ``max_frames`` usable frames are kept (None: all). The depth camera defines the
+       scan's camera: depth at its own resolution, or resized to ``image_size`` = (width, height) by
+       nearest neighbour (no depth is invented by interpolation) with correspondingly scaled
+       intrinsics. Colour is resampled (nearest) onto the same pixels through the two pinhole matrices,
+       assuming, as in ScanNet's releases, that colour and depth share centre and axes; colour pixels
+       outside the colour image are black.
+    2. **Reconstruction.** The kept frames are fused into a TSDF (:class:`~priors3d.fusion.TSDFVolume`,
+       truncation ``trunc_voxels``) on a grid covering the mesh's bounds plus ``margin_voxels`` voxels
+       on every side, its origin snapped to a multiple of ``voxel_size``. ScanNet's world frame is
+       already the project's (metres, z up, floor near z = 0 after ScanNet's alignment), so no axis
+       change is applied.
+    3. **Surface labels.** An observed surface voxel (``weight > 0`` and ``|tsdf| < 1``, as in the
+       synthetic scans) takes the labels of its nearest mesh vertex (any vertex, annotated or not, so
+       unannotated surface stays void instead of borrowing a neighbour's label) when that vertex lies
+       within ``label_distance_voxels`` voxels of its centre; else it stays (0, 0). The per-vertex
+       labels come from :func:`instance_labels` (classes by :func:`scannet_class_id`). This relies on
+       the mesh being dense relative to the voxels (``vh_clean_2`` meshes have vertices a few cm apart).
+    4. **Instances.** Thing objects of the aggregation that own at least one vertex and at least one
+       labelled surface voxel are renumbered 1..M in ``objectId`` order (``meta["source_object_ids"]``
+       maps rows back; objects without a labelled voxel are listed in ``meta["dropped_object_ids"]``).
+       The *box* of an instance is the bounding box of its mesh vertices: amodal only as far as the
+       mesh shows (ScanNet has no complete geometry of the objects without Scan2CAD CAD alignments,
+       so unseen backs or undersides are not in it). An instance's voxels are also limited to the
+       voxels that touch its box (a voxel whose nearest vertex is an instance's vertex but that lies
+       beyond the box keeps its semantic class with instance 0), as :class:`Scan` requires.
+       The *complete* mask equals the *visible* mask: the instance's observed surface voxels. Hence
+       completeness is 1 by definition here (recorded as ``meta["completeness"]``); real ScanNet data
+       cannot supply RevealNet's complete targets on its own.
+    5. **Frames and point clouds.** The scan stores the kept frames' depth, colour and pose and the
+       intrinsics; every ``point_frame_stride``-th kept frame gets a world point cloud voxel-downsampled
+       at ``point_voxel_size`` (:func:`~priors3d.synth.build.frame_point_clouds`).
+
+    Args:
+        scene_dir: the scene folder ``sceneXXXX_XX`` (files named after it; see
+            :func:`scannet_scene_files`).
+        voxel_size: voxel edge in metres. frame_skip: keep every k-th frame (>= 1).
+        max_frames: at most this many usable frames (None: all). trunc_voxels: TSDF truncation.
+        image_size: None (the depth images' size) or (width, height) of the stored frames.
+        name: the scan's name (default: the folder's name).
+        label_map_path: the label map tsv (default: see :func:`scannet_scene_files`).
+        margin_voxels: voxels added around the mesh bounds (>= 1).
+        label_distance_voxels: how far (voxels) the nearest vertex may lie for a voxel to take its label.
+        point_frame_stride, point_voxel_size: per-frame point clouds (see step 5).
+        device: torch device for the fusion.
+
+    Memory: every kept frame is held as float32 depth and uint8 colour; for a full scene at 640 x 480
+    choose ``frame_skip`` / ``max_frames`` / ``image_size`` accordingly.
+
+    Returns:
+        a validated :class:`~priors3d.data.scan.Scan`; ``meta`` holds ``generator``, ``source``
+        (``"scannet"``), ``scene``, ``files``, ``settings``, ``frame_indices`` (indices in the .sens of
+        the stored frames), ``skipped_invalid_pose`` (indices read but skipped), ``source_object_ids``,
+        ``source_labels``, ``dropped_object_ids``, ``world_frame`` and ``completeness``.
+    Raises:
+        ScanNetFormatError: a missing file (named) or a malformed one; ValueError: bad arguments, or
+        no frame with a usable pose.
+    """
+    from ..classes import CLASSES
+    from ..data.scan import Scan
+    from ..fusion import TSDFVolume
+    from ..geometry import VoxelGrid
+    from ..synth.build import frame_point_clouds
+
+    def positive(value, label, integer=False, low_ok=False):
+        kind_ok = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
+        if isinstance(value, bool) or not kind_ok or not math.isfinite(value) or value < (1 if integer else 0) \
+                or (not integer and value == 0):
+            raise ValueError(f"{label}={value!r} must be a positive {'integer' if integer else 'finite number'}")
+
+    positive(voxel_size, "voxel_size")
+    positive(trunc_voxels, "trunc_voxels")
+    positive(label_distance_voxels, "label_distance_voxels")
+    positive(point_voxel_size, "point_voxel_size")
+    positive(margin_voxels, "margin_voxels", integer=True)
+    positive(point_frame_stride, "point_frame_stride", integer=True)
+    _check_skip(frame_skip, max_frames)
+    if image_size is not None:
+        size = tuple(image_size) if isinstance(image_size, (tuple, list)) else ()
+        if len(size) != 2 or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 1
+                                     for s in size):
+            raise ValueError(f"image_size={image_size!r} must be None or (width, height), positive integers")
+        image_size = (int(size[0]), int(size[1]))
+    files = scannet_scene_files(scene_dir, label_map_path)
+    if name is None:
+        name = files.name
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"name={name!r} must be a non-empty string")
+    voxel_size = float(voxel_size)
+
+    # annotations on the mesh ---------------------------------------------------------------------
+    mesh = read_mesh(files.mesh, require_colors=False)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    seg_ids = read_segments(files.segments, num_vertices=len(vertices))
+    aggregation = read_aggregation(files.aggregation)
+    label_map = read_label_map(files.label_map)
+    v_semantic, v_instance = instance_labels(seg_ids, aggregation, label_map)
+
+    # frames ---------------------------------------------------------------------------------------
+    header = read_sens_header(files.sens)
+    K_depth = header.K_depth
+    K_color = header.K_color
+    depth_size = (header.depth_width, header.depth_height)
+    out_size = image_size or depth_size
+    K = _scaled_intrinsics(K_depth, depth_size, out_size) if out_size != depth_size else K_depth.copy()
+    rows, cols, inside = _color_lookup(K_color, K, (header.color_width, header.color_height), out_size)
+    depths, colors, poses, kept, skipped = [], [], [], [], []
+    for frame in iter_sens_frames(files.sens, frame_skip=frame_skip):
+        if max_frames is not None and len(kept) >= max_frames:
+            break
+        if not _frame_pose_ok(frame):
+            skipped.append(frame.index)
+            continue
+        d = frame.depth if out_size == depth_size else _resize_nearest(frame.depth, out_size)
+        c = frame.color[rows[:, None], cols[None, :]]
+        c[~inside] = 0
+        depths.append(np.ascontiguousarray(d, np.float32))
+        colors.append(np.ascontiguousarray(c, np.uint8))
+        poses.append(frame.cam_to_world)
+        kept.append(frame.index)
+    if not kept:
+        raise ValueError(f"{files.sens}: no frame with a valid pose among those read "
+                         f"(frame_skip={frame_skip}, {len(skipped)} skipped for invalid poses)")
+    depth = np.stack(depths)
+    color = np.stack(colors)
+    poses = np.stack(poses).astype(np.float64)
+
+    # reconstruction -------------------------------------------------------------------------------
+    margin = margin_voxels * voxel_size
+    lower = np.floor(vertices.min(0) / voxel_size) * voxel_size - margin
+    upper = vertices.max(0) + margin
+    grid = VoxelGrid.from_bounds(lower, upper, voxel_size)
+    volume = TSDFVolume(grid, trunc_voxels=trunc_voxels, device=device)
+    for n in range(len(depth)):
+        volume.integrate(depth[n], K, poses[n])
+    tsdf = volume.tsdf.cpu().numpy().astype(np.float32)
+    weight = volume.weight.cpu().numpy().astype(np.float32)
+
+    # surface labels from the nearest vertex ------------------------------------------------------
+    from scipy.spatial import cKDTree
+
+    semantic = np.zeros(grid.shape, np.uint8)
+    raw_instance = np.zeros(grid.shape, np.int64)  # object_id + 1, before renumbering
+    idx = np.argwhere((weight > 0) & (np.abs(tsdf) < 1.0))
+    if len(idx):
+        dist, nearest = cKDTree(vertices).query(grid.index_centers(idx), k=1)
+        keep = dist <= label_distance_voxels * voxel_size
+        idx, nearest = idx[keep], nearest[keep]
+        semantic[tuple(idx.T)] = v_semantic[nearest].astype(np.uint8)
+        raw_instance[tuple(idx.T)] = v_instance[nearest]
+
+    # instances ------------------------------------------------------------------------------------
+    origin = grid.origin_array
+    instance = np.zeros(grid.shape, np.int16)
+    classes, boxes, masks, source_ids, source_labels, dropped = [], [], [], [], [], []
+    label_of = {o.object_id: o.label for o in aggregation}
+    for raw_id in np.unique(v_instance[v_instance > 0]):
+        verts = vertices[v_instance == raw_id]
+        box = np.concatenate([verts.min(0), verts.max(0)]).astype(np.float32)
+        for a in range(3):  # a flat object (one vertex plane) still needs max > min
+            if box[3 + a] <= box[a]:
+                box[3 + a] = np.nextafter(box[a], np.float32(np.inf))
+        # voxels whose closed extent touches the closed box (as Scan checks it); the small tolerance
+        # absorbs float32 rounding of a face that lies exactly on a voxel boundary (Scan allows 1e-3)
+        lo = np.ceil((box[:3].astype(np.float64) - origin) / voxel_size - 1e-4) - 1
+        hi = np.floor((box[3:].astype(np.float64) - origin) / voxel_size + 1e-4)
+        lo = np.clip(lo, 0, np.asarray(grid.shape)).astype(np.int64)
+        hi = np.clip(hi + 1, 0, np.asarray(grid.shape)).astype(np.int64)
+        mask = np.zeros(grid.shape, bool)
+        if (hi > lo).all():
+            sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+            mask[sl] = raw_instance[sl] == raw_id
+        if not mask.any():
+            dropped.append(int(raw_id) - 1)
+            continue
+        masks.append(mask)
+        classes.append(int(v_semantic[v_instance == raw_id][0]))
+        boxes.append(box)
+        source_ids.append(int(raw_id) - 1)
+        source_labels.append(label_of[int(raw_id) - 1])
+        instance[mask] = len(masks)
+    thing_ids = {c.id for c in CLASSES if c.is_thing}
+    assert all(c in thing_ids for c in classes)  # instance_labels gives instances to things only
+
+    # point clouds ---------------------------------------------------------------------------------
+    points, offsets = frame_point_clouds(depth, K, poses, point_frame_stride, point_voxel_size)
+
+    meta = {
+        "generator": "priors3d.data.scannet.scan_from_scannet",
+        "source": "scannet",
+        "scene": files.name,
+        "files": {k: str(getattr(files, k).name) for k in ("sens", "mesh", "segments", "aggregation", "label_map")},
+        "settings": {
+            "voxel_size": voxel_size, "frame_skip": int(frame_skip),
+            "max_frames": None if max_frames is None else int(max_frames), "trunc_voxels": float(trunc_voxels),
+            "image_size": list(out_size), "margin_voxels": int(margin_voxels),
+            "label_distance_voxels": float(label_distance_voxels), "point_frame_stride": int(point_frame_stride),
+            "point_voxel_size": float(point_voxel_size),
+        },
+        "frame_indices": [int(i) for i in kept],
+        "skipped_invalid_pose": [int(i) for i in skipped],
+        "source_object_ids": source_ids,
+        "source_labels": source_labels,
+        "dropped_object_ids": dropped,
+        "world_frame": "ScanNet world frame as stored: metres, z up; no axis change applied",
+        "completeness": "1 by definition: complete mask = visible mask = the instance's observed surface "
+                        "voxels (ScanNet has no complete object geometry without Scan2CAD); boxes are the "
+                        "bounds of the instance's mesh vertices",
+    }
+    return Scan.from_full_masks(
+        name, grid, tsdf, weight, semantic, instance,
+        np.array(classes, np.int32).reshape(-1), np.array(boxes, np.float32).reshape(-1, 6),
+        masks, masks,
+        depth=depth, color=color, poses=np.ascontiguousarray(poses), intrinsics=np.asarray(K, np.float64),
+        points=points, point_offsets=offsets, meta=meta,
+    )
