@@ -5,6 +5,7 @@ Commands:
     reproduce       the main job: run every pipeline step into a results folder (resumable)
     student         write student copies of the notebooks (exercise solutions replaced by stubs)
     make-sample     regenerate the committed data sample (data_small/)
+    make-data       generate a synthetic train/val/test dataset (parallel, resumable) and print its summary
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def _bench(args) -> int:
 def _reproduce(args) -> int:
     from .reproduce import reproduce
 
-    return reproduce(Path(args.out), quick=args.quick, force=args.force)
+    return reproduce(Path(args.out), quick=args.quick, force=args.force, data_dir=args.data_dir)
 
 
 def _student(args) -> int:
@@ -66,6 +67,19 @@ def _make_sample(args) -> int:
 
     manifest = make_sample(args.out)
     print(json.dumps(json.loads(Path(manifest).read_text()), indent=2))
+    return 0
+
+
+def _make_data(args) -> int:
+    from .synth.dataset import format_summary, generate_dataset
+
+    try:
+        summary = generate_dataset(args.out, preset=args.preset, seed=args.seed, counts=args.counts,
+                                   workers=args.workers, progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_summary(summary, args.out))
     return 0
 
 
@@ -90,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", default="results")
     rep.add_argument("--quick", action="store_true", help="QUICK sizes everywhere (a smoke run)")
     rep.add_argument("--force", action="store_true", help="redo every step even if done")
+    rep.add_argument("--data-dir", default=None,
+                     help="where the make-data step writes the dataset (default: $PRIORS3D_DATA_DIR or "
+                          "~/.cache/priors3d/datasets/<preset>-seed0)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")
@@ -100,6 +117,15 @@ def build_parser() -> argparse.ArgumentParser:
     sample = sub.add_parser("make-sample", help="regenerate data_small/")
     sample.add_argument("--out", default="data_small")
     sample.set_defaults(run=_make_sample)
+
+    data = sub.add_parser("make-data", help="generate a synthetic train/val/test dataset")
+    data.add_argument("--preset", default="compact", help="compact (training data) or tiny (tests)")
+    data.add_argument("--out", required=True, help="folder to write the scans and dataset.json into")
+    data.add_argument("--seed", type=int, default=0)
+    data.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    data.add_argument("--counts", default=None, help="scans per split as train,val,test (default: the preset's)")
+    data.add_argument("--no-progress", action="store_true", help="no progress bar")
+    data.set_defaults(run=_make_data)
     return parser
 
 

@@ -1,8 +1,20 @@
 """The main job behind ``make reproduce``: run every pipeline step into a results folder.
 
-Steps (so far): execute each lesson notebook in full mode into ``results/notebooks/`` (recording
-the figures it measured), then the fusion benchmark. ``results/metrics.json`` gathers every measured
-figure and ``results/REPORT.md`` is rendered from it.
+Steps (so far): generate the compact synthetic dataset (``make-data compact``), execute each lesson
+notebook in full mode into ``results/notebooks/`` (recording the figures it measured), then the fusion
+benchmark. ``results/metrics.json`` gathers every measured figure and ``results/REPORT.md`` is
+rendered from it.
+
+The dataset lives outside the repository, in a cache folder shared by runs: by default
+``~/.cache/priors3d/datasets/compact-seed0`` (``tiny-seed0`` with ``--quick``, which uses the tiny
+preset and 4 / 2 / 2 scans). Set the environment variable ``PRIORS3D_DATA_DIR`` or pass
+``python -m priors3d reproduce --data-dir DIR`` to put it elsewhere (the option wins). The step's
+fingerprint is the preset's configuration, the seed, the counts and the library source; its output
+is the folder's ``dataset.json``, and its summary (scans, objects per class, mean completeness, disk
+size, time) goes into ``metrics.json`` under ``dataset`` and into the report. Within the step, the
+generator resumes scan by scan; when the library source changed since the folder was made (recorded
+in its ``.source_digest``), the old scans are deleted first, because the generator may now make
+different ones.
 
 Resumable: ``results/steps.json`` records, per finished step, a fingerprint of its inputs (the
 notebook or settings, the library's source, the mode). A later run skips a step whose fingerprint is
@@ -90,9 +102,53 @@ def _bench_step(out: Path, quick: bool) -> Step:
     return Step("bench fusion", [settings], [result], run)
 
 
-def _steps(out: Path, quick: bool) -> list[Step]:
+DATA_SEED = 0
+#: (preset, counts) of the make-data step per mode.
+DATA_SETTINGS = {
+    "full": ("compact", {"train": 160, "val": 20, "test": 20}),
+    "quick": ("tiny", {"train": 4, "val": 2, "test": 2}),
+}
+SOURCE_DIGEST_FILE = ".source_digest"
+
+
+def default_data_dir(quick: bool = False) -> Path:
+    """``$PRIORS3D_DATA_DIR`` if set, else ``~/.cache/priors3d/datasets/<preset>-seed<seed>``."""
+    env = os.environ.get("PRIORS3D_DATA_DIR")
+    if env:
+        return Path(env).expanduser()
+    preset = DATA_SETTINGS["quick" if quick else "full"][0]
+    return Path.home() / ".cache" / "priors3d" / "datasets" / f"{preset}-seed{DATA_SEED}"
+
+
+def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
+    from .synth.build import PRESETS
+
+    preset, counts = DATA_SETTINGS["quick" if quick else "full"]
+    data_dir = Path(data_dir).expanduser() if data_dir is not None else default_data_dir(quick)
+    record = data_dir / "dataset.json"
+    settings = {"preset": preset, "config": PRESETS[preset].to_dict(), "seed": DATA_SEED, "counts": counts}
+
+    def run():
+        from .synth.dataset import SPLITS, generate_dataset
+
+        digest = _library_digest()
+        stamp = data_dir / SOURCE_DIGEST_FILE
+        if stamp.exists() and stamp.read_text().strip() != digest:
+            for split in SPLITS:  # the generator's code changed: its old scans may differ from new ones
+                for path in sorted((data_dir / split).glob(f"{split}_[0-9][0-9][0-9][0-9].*")):
+                    if path.suffix in (".npz", ".json"):
+                        path.unlink()
+            record.unlink(missing_ok=True)
+        atomic_write_text(stamp, digest + "\n")
+        generate_dataset(data_dir, preset=preset, seed=DATA_SEED, counts=counts, workers=max(1, min(2, os.cpu_count() or 1)))
+
+    return Step(f"make-data {preset}", [settings], [record], run)
+
+
+def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
-    return [_notebook_step(nb, out, quick) for nb in notebooks] + [_bench_step(out, quick)]
+    return ([_data_step(out, quick, data_dir)] + [_notebook_step(nb, out, quick) for nb in notebooks]
+            + [_bench_step(out, quick)])
 
 
 def _environment() -> dict:
@@ -108,8 +164,10 @@ def _environment() -> dict:
     }
 
 
-def reproduce(out: Path, quick: bool = False, force: bool = False) -> int:
-    """Run the pipeline into ``out``; returns 0 when every step succeeded, 1 otherwise."""
+def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None) -> int:
+    """Run the pipeline into ``out``; returns 0 when every step succeeded, 1 otherwise.
+
+    ``data_dir``: where the make-data step writes the dataset (None: :func:`default_data_dir`)."""
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -118,7 +176,7 @@ def reproduce(out: Path, quick: bool = False, force: bool = False) -> int:
     state = read_json(state_path, default={})
     library = _library_digest()
     failures = []
-    steps = _steps(out, quick)
+    steps = _steps(out, quick, data_dir) if data_dir is not None else _steps(out, quick)
     bar = tqdm(steps, desc="reproduce", unit="step")
     for step in bar:
         bar.set_postfix_str(step.name)
@@ -139,7 +197,7 @@ def reproduce(out: Path, quick: bool = False, force: bool = False) -> int:
             state[step.name] = {"fingerprint": fingerprint, "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
             bar.write(f"done  {step.name} in {seconds:.0f} s")
         write_json(state_path, state)
-    metrics = _collect_metrics(out, state, quick)
+    metrics = _collect_metrics(out, state, quick, steps)
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "REPORT.md", render_report(metrics))
     print(f"wrote {out / 'metrics.json'} and {out / 'REPORT.md'}")
@@ -149,11 +207,28 @@ def reproduce(out: Path, quick: bool = False, force: bool = False) -> int:
     return 0
 
 
-def _collect_metrics(out: Path, state: dict, quick: bool) -> dict:
+def _dataset_metrics(steps: list) -> dict | None:
+    """The make-data step's dataset.json, reduced to the figures the report shows."""
+    for step in steps:
+        if step.name.startswith("make-data") and step.outputs:
+            try:
+                record = read_json(step.outputs[0], default=None)
+            except ValueError:
+                return None
+            if not record:
+                return None
+            summary = record.get("summary", {})
+            return {"folder": str(step.outputs[0].parent), "preset": record.get("preset"),
+                    "seed": record.get("seed"), **summary}
+    return None
+
+
+def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = None) -> dict:
     notebooks = {}
     for path in sorted((out / "metrics").glob("*.json")):  # each notebook saves {its stem: figures}
         notebooks.update(read_json(path, default={}) or {path.stem: {}})
     return {
+        "dataset": _dataset_metrics(steps or []),
         "mode": "quick" if quick else "full",
         "environment": _environment(),
         "steps": state,
@@ -207,6 +282,27 @@ def render_report(metrics: dict) -> str:
     ]
     steps = sorted(metrics["steps"].items(), key=lambda item: item[1]["finished"])
     lines += [f"| {name} | {s['seconds']} | {s['finished']} |" for name, s in steps]
+    data = metrics.get("dataset")
+    if data and data.get("scans"):
+        run = data.get("run") or {}
+        splits = list(data["scans"])
+        lines += [
+            "",
+            f"## Synthetic dataset (`python -m priors3d make-data --preset {data['preset']}`)",
+            "",
+            f"Folder `{data['folder']}`, seed {data['seed']}: {data['total_scans']} scans, {data['objects']} objects, "
+            f"mean completeness {(data['mean_completeness'] or 0) * 100:.1f} % (visible / complete voxels per object), "
+            f"{data['disk_bytes'] / 1e6:.1f} MB on disk."
+            + (f" Last run: built {run['built']}, skipped {run['skipped']}, {run['wall_time_s']:.1f} s wall time"
+               + (f", {run['seconds_per_scan']:.2f} s per built scan with {run['workers']} workers." if run.get("seconds_per_scan") else ".")
+               if run else ""),
+            "",
+            "| class | " + " | ".join(splits) + " | total |",
+            "| --- | " + " | ".join("---:" for _ in splits) + " | ---: |",
+            "| scans | " + " | ".join(str(data["scans"][s]) for s in splits) + f" | {data['total_scans']} |",
+        ]
+        lines += [f"| {c} | " + " | ".join(str(data["objects_per_split"][s][c]) for s in splits) + f" | {n} |"
+                  for c, n in data["objects_per_class"].items()]
     bench = metrics.get("bench_fusion")
     if bench:
         s = bench["settings"]

@@ -8,20 +8,33 @@ import pytest
 import trimesh
 
 from priors3d import reproduce as rep
-from priors3d.data.sample import default_sample_dir, load_demo_frames, make_sample, verify_sample
+from priors3d.data.sample import (SAMPLE_SCANS, default_sample_dir, load_demo_frames, make_demo_frames,
+                                  sample_scan_paths, verify_sample)
+from priors3d.data.scan import load_scan
 from priors3d.eval import point_to_mesh_distance
 from priors3d.fusion import TSDFVolume
 from priors3d.io import atomic_write_bytes, read_json, save_npz, sha256_file
+from priors3d.synth.dataset import generate_dataset
 from priors3d.synth.demo import demo_grid, demo_room
 
 
 def test_committed_sample_is_intact_and_regenerates_byte_for_byte(tmp_path):
+    """Regenerate the demo frames and ONE scan (the first train scan) and compare with the manifest."""
     committed = default_sample_dir()
     assert verify_sample(committed) == []
-    make_sample(tmp_path)
     manifest = json.loads((committed / "MANIFEST.json").read_text())
-    for name, entry in manifest["files"].items():
-        assert sha256_file(tmp_path / name) == entry["sha256"], f"{name} differs from what the generator makes"
+    scans = sample_scan_paths(committed)
+    assert len(scans) == 3 and all(p.is_file() for p in scans)
+    assert {"demo_frames.npz", "scans/train/train_0000.npz", "scans/train/train_0000.json",
+            "scans/val/val_0000.npz", "scans/dataset.json"} <= set(manifest["files"])
+    assert sum(e["bytes"] for e in manifest["files"].values()) < 10_000_000
+    for scan in scans:
+        assert load_scan(scan).validate().num_instances > 0
+
+    make_demo_frames(tmp_path)
+    generate_dataset(tmp_path / "scans", progress=False, workers=1, **{**SAMPLE_SCANS, "counts": (1, 0, 0)})
+    for name in ("demo_frames.npz", "scans/train/train_0000.npz", "scans/train/train_0000.json"):
+        assert sha256_file(tmp_path / name) == manifest["files"][name]["sha256"], f"{name} differs from what the generator makes"
 
 
 def test_corrupt_sample_is_reported(tmp_path):
@@ -110,3 +123,26 @@ def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkey
     report = (tmp_path / "REPORT.md").read_text()
     assert "| a |" in report and "| boom |" not in report
     assert set(read_json(tmp_path / "metrics.json")["steps"]) == {"a", "b"}
+
+
+def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
+    monkeypatch.delenv("PRIORS3D_DATA_DIR", raising=False)
+    assert rep.default_data_dir().parts[-3:] == ("priors3d", "datasets", "compact-seed0")
+    assert rep.default_data_dir(quick=True).name == "tiny-seed0"
+    monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "env"))
+    assert rep.default_data_dir() == tmp_path / "env"
+    step = rep._steps(tmp_path, True, tmp_path / "option")[0]
+    assert step.name == "make-data tiny" and step.outputs == [tmp_path / "option" / "dataset.json"]
+    assert step.inputs[0]["seed"] == 0 and step.inputs[0]["config"]["voxel_size"] == 0.12
+    record = {"preset": "tiny", "seed": 0, "summary": {
+        "scans": {"train": 1, "val": 0, "test": 0}, "total_scans": 1, "objects": 2,
+        "objects_per_class": {"chair": 2}, "objects_per_split": {"train": {"chair": 2}, "val": {"chair": 0}, "test": {"chair": 0}},
+        "mean_completeness": 0.5, "disk_bytes": 2_000_000,
+        "run": {"built": 1, "skipped": 0, "workers": 2, "wall_time_s": 3.0, "seconds_per_scan": 3.0}}}
+    (tmp_path / "option").mkdir()
+    (tmp_path / "option" / "dataset.json").write_text(json.dumps(record))
+    metrics = {"mode": "quick", "environment": {"platform": "p", "cpu_count": 2, "python": "3", "torch": "x",
+                                                 "torch_threads": 2, "device": "cpu"},
+               "steps": {}, "notebooks": {}, "dataset": rep._dataset_metrics([step])}
+    report = rep.render_report(metrics)
+    assert "## Synthetic dataset" in report and "| chair | 2 | 0 | 0 | 2 |" in report and "50.0 %" in report

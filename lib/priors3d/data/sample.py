@@ -1,9 +1,19 @@
 """The committed data sample in ``data_small/``, made by the project's own generator.
 
-``python -m priors3d make-sample --out data_small`` renders the demo room (:mod:`priors3d.synth.demo`)
-along its camera loop and writes ``demo_frames.npz`` plus ``MANIFEST.json`` (SHA-256 and size of every
-file, and the command that made them). Writing is deterministic: the same command gives the same
-bytes on the same machine, which a test checks against the committed files.
+``python -m priors3d make-sample --out data_small`` writes
+
+- ``demo_frames.npz``: the demo room (:mod:`priors3d.synth.demo`) rendered along its camera loop;
+- ``scans/``: a few tiny synthetic scans made by the dataset generator
+  (:func:`priors3d.synth.dataset.generate_dataset` with :data:`SAMPLE_SCANS`: the ``"tiny"`` preset,
+  seed 0, 2 train / 1 val / 0 test scans), i.e. ``scans/train/train_0000.npz`` (+ ``.json`` sidecar),
+  ``scans/train/train_0001.*``, ``scans/val/val_0000.*`` and ``scans/dataset.json`` (without the
+  run timings, so that it too is deterministic);
+- ``MANIFEST.json``: SHA-256 and size of every file above (paths relative to ``data_small/``, with
+  ``/`` separators) and the command that made them.
+
+Writing is deterministic: the same command gives the same bytes on the same machine, which a test
+checks against the committed files. The scans are always rebuilt (never resumed), so the sample
+follows the generator's current code.
 
 ``demo_frames.npz`` holds ``depth`` (N, H, W) float32 metres, ``color`` (N, H, W, 3) uint8,
 ``mesh_id`` (N, H, W) int8 (index into the demo room's objects, -1 = nothing), ``poses`` (N, 4, 4)
@@ -19,9 +29,13 @@ import numpy as np
 from ..geometry import intrinsics_from_fov
 from ..io import read_json, save_npz, sha256_file, write_json
 
-__all__ = ["SAMPLE_FRAMES", "SAMPLE_SIZE", "make_sample", "load_demo_frames", "verify_sample", "default_sample_dir"]
+__all__ = ["SAMPLE_FRAMES", "SAMPLE_SCANS", "sample_scan_paths", "SAMPLE_SIZE", "make_sample", "make_demo_frames",
+           "make_sample_scans", "load_demo_frames", "verify_sample", "default_sample_dir"]
 
 SAMPLE_FRAMES = 12
+#: The tiny scans in ``data_small/scans/``: arguments of :func:`priors3d.synth.dataset.generate_dataset`.
+SAMPLE_SCANS = {"preset": "tiny", "seed": 0, "counts": {"train": 2, "val": 1, "test": 0}}
+SCANS_DIR = "scans"
 SAMPLE_SIZE = (160, 120)
 FRAMES_FILE = "demo_frames.npz"
 MANIFEST_FILE = "MANIFEST.json"
@@ -33,8 +47,17 @@ def default_sample_dir() -> Path:
     return Path(__file__).resolve().parents[3] / "data_small"
 
 
-def make_sample(out_dir) -> Path:
-    """Render the demo sample into ``out_dir`` and write its manifest; returns the manifest path."""
+def sample_scan_paths(sample_dir=None) -> list[Path]:
+    """The ``.npz`` files of the sample's scans (train, then val, then test), whether present or not."""
+    from ..synth.dataset import SPLITS, scan_name
+
+    root = Path(sample_dir or default_sample_dir()) / SCANS_DIR
+    counts = SAMPLE_SCANS["counts"]
+    return [root / split / f"{scan_name(split, i)}.npz" for split in SPLITS for i in range(counts[split])]
+
+
+def make_demo_frames(out_dir) -> Path:
+    """Render only ``demo_frames.npz`` into ``out_dir``; returns its path."""
     from ..synth.demo import demo_room, demo_trajectory
     from ..synth.scanner import MeshScene
 
@@ -51,12 +74,35 @@ def make_sample(out_dir) -> Path:
         "poses": poses.astype(np.float64),
         "K": K,
     })
-    files = {FRAMES_FILE: {"sha256": sha256_file(out_dir / FRAMES_FILE), "bytes": (out_dir / FRAMES_FILE).stat().st_size}}
+    return out_dir / FRAMES_FILE
+
+
+def make_sample_scans(out_dir, workers: int = 1) -> list[Path]:
+    """Build only the sample's scans into ``out_dir/scans`` (always rebuilt); returns every file written."""
+    from ..synth.dataset import DATASET_FILE, generate_dataset
+
+    scans_dir = Path(out_dir) / SCANS_DIR
+    generate_dataset(scans_dir, workers=workers, progress=False, overwrite=True, record_run=False, **SAMPLE_SCANS)
+    paths = sample_scan_paths(out_dir)
+    return [p for npz in paths for p in (npz, npz.with_suffix(".json"))] + [scans_dir / DATASET_FILE]
+
+
+def make_sample(out_dir, workers: int = 1) -> Path:
+    """Write the whole sample (demo frames, scans) into ``out_dir`` and its manifest; returns the
+    manifest path. ``workers`` processes build the scans (1: in this process, the default, since
+    three tiny scans take about two seconds)."""
+    out_dir = Path(out_dir)
+    written = [make_demo_frames(out_dir)] + make_sample_scans(out_dir, workers=workers)
+    files = {}
+    for path in written:
+        files[path.relative_to(out_dir).as_posix()] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
     return write_json(out_dir / MANIFEST_FILE, {"generated_by": COMMAND, "files": files})
 
 
 def verify_sample(sample_dir=None) -> list[str]:
-    """Problems with the sample (empty list = intact): missing manifest or files, sizes, checksums."""
+    """Problems with the sample (empty list = intact): a missing manifest, an expected file (the demo
+    frames, each sample scan) that the manifest does not list, and for every listed file (demo frames,
+    scans, sidecars, ``scans/dataset.json``): missing, wrong size or wrong SHA-256."""
     sample_dir = Path(sample_dir or default_sample_dir())
     try:
         manifest = read_json(sample_dir / MANIFEST_FILE)
@@ -65,6 +111,9 @@ def verify_sample(sample_dir=None) -> list[str]:
     if manifest is None:
         return [f"{sample_dir / MANIFEST_FILE} is missing"]
     problems = []
+    expected = [FRAMES_FILE] + [p.relative_to(sample_dir).as_posix() for p in sample_scan_paths(sample_dir)]
+    problems += [f"{sample_dir / name} is not listed in {MANIFEST_FILE}; run `{COMMAND}`"
+                 for name in expected if name not in manifest.get("files", {})]
     for name, entry in manifest.get("files", {}).items():
         path = sample_dir / name
         if not path.exists():

@@ -1,0 +1,338 @@
+"""Generate a whole synthetic dataset: many scans in train / val / test splits, in parallel, resumable.
+
+``generate_dataset(out_dir, preset="compact", seed=0)`` (also ``python -m priors3d make-data``) builds
+every scan of every split with :func:`~priors3d.synth.build.sample_scan_room` and
+:func:`~priors3d.synth.build.build_scan` and saves it with :func:`~priors3d.data.scan.save_scan`:
+
+    out_dir/
+      train/train_0000.npz  train/train_0000.json   (scan + sidecar)
+      ...
+      val/val_0000.npz ...
+      test/test_0000.npz ...
+      dataset.json                                  (written last, atomically)
+
+Seeds. Scan ``i`` of split ``s`` (``s`` = 0, 1, 2 for train, val, test) draws two seeds from
+``numpy.random.SeedSequence([seed, s, i])``: one for the room layout, one for the capture (trajectory
+and depth noise). A scan therefore depends only on ``(seed, split, i)`` and the preset -- not on the
+counts of other splits, the number of workers or the order in which scans finish -- and the same
+arguments give the same bytes on the same machine.
+
+Parallelism. Scans are built by ``workers`` processes (:class:`concurrent.futures.ProcessPoolExecutor`
+with the ``spawn`` start method, so no worker inherits a half-initialised torch / Open3D thread pool
+from the parent). Each worker limits torch to one thread, so ``workers`` processes use ``workers``
+cores without oversubscription. With ``workers=1``, or a single scan left to build, everything runs in
+this process.
+
+Resuming. A scan whose ``.npz`` and sidecar agree (:func:`~priors3d.data.scan.is_valid_scan`) is
+skipped, so an interrupted run continues where it stopped. A valid scan made with another preset or
+seed raises ValueError (choose another ``out_dir`` or delete it) rather than being silently mixed in.
+``overwrite=True`` rebuilds every scan regardless.
+
+Summary (returned, and stored in ``dataset.json``): scans per split, objects per thing class (per
+split and in total), mean completeness (the mean over objects of visible / complete voxels,
+:attr:`~priors3d.data.scan.Scan.completeness`), bytes on disk, and -- in the ``run`` block -- how many
+scans were built or skipped, the wall time and the seconds per built scan. The ``run`` block changes
+from run to run; ``record_run=False`` leaves it out of ``dataset.json`` so that the file is
+deterministic (as ``data_small/`` needs).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from numbers import Integral
+from pathlib import Path
+
+import numpy as np
+
+from ..classes import CLASSES
+from ..data.scan import is_valid_scan, load_scan, save_scan, sidecar_path
+from ..io import read_json, write_json
+from .build import PRESETS
+
+__all__ = ["SPLITS", "DEFAULT_COUNTS", "DATASET_FILE", "scan_seeds", "parse_counts", "generate_dataset",
+           "format_summary"]
+
+SPLITS = ("train", "val", "test")
+#: Scans per split for each preset. Compact: about 1.1-1.5 s per scan and core, so 200 scans take
+#: roughly 2-3 minutes on two cores. Tiny: a few seconds, for tests and quick runs.
+DEFAULT_COUNTS = {
+    "compact": {"train": 160, "val": 20, "test": 20},
+    "tiny": {"train": 6, "val": 2, "test": 2},
+}
+DATASET_FILE = "dataset.json"
+THING_NAMES = [c.name for c in CLASSES if c.is_thing]
+
+
+#: Room layouts tried per scan before giving up (see :func:`room_seed`).
+MAX_ROOM_ATTEMPTS = 16
+
+
+def scan_seeds(seed: int, split: str, index: int) -> tuple[int, int]:
+    """(room seed, capture seed) of scan ``index`` of ``split``, from ``SeedSequence([seed, s, index])``."""
+    state = np.random.SeedSequence([int(seed), SPLITS.index(split), int(index)]).generate_state(2)
+    return int(state[0]), int(state[1])
+
+
+def room_seed(first: int, attempt: int) -> int:
+    """The room seed of try ``attempt``: ``first`` itself for try 0, then ``SeedSequence([first, attempt])``.
+
+    :func:`~priors3d.synth.rooms.sample_room` gives up (``RoomSamplingError``) on the rare seed whose
+    objects do not fit its room; the generator then draws the next seed of this fixed sequence, so
+    the scan stays a deterministic function of ``(seed, split, index)``."""
+    if attempt == 0:
+        return int(first)
+    return int(np.random.SeedSequence([int(first), int(attempt)]).generate_state(1)[0])
+
+
+def scan_name(split: str, index: int) -> str:
+    return f"{split}_{index:04d}"
+
+
+def parse_counts(counts, preset: str = "compact") -> dict:
+    """Normalise ``counts`` to ``{"train": n, "val": n, "test": n}``.
+
+    Accepts None (the preset's :data:`DEFAULT_COUNTS`), a dict with some of the split names, a
+    sequence of three integers (train, val, test) or a string ``"train,val,test"`` (the CLI's form).
+    Raises ValueError naming ``counts`` for anything else or a negative / non-integer count.
+    """
+    if counts is None:
+        return dict(DEFAULT_COUNTS[preset])
+    if isinstance(counts, str):
+        parts = [p.strip() for p in counts.split(",")]
+        try:
+            counts = [int(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"counts={counts!r} must be three integers 'train,val,test', e.g. '160,20,20'") from None
+    if isinstance(counts, dict):
+        unknown = set(counts) - set(SPLITS)
+        if unknown:
+            raise ValueError(f"counts has unknown split(s) {sorted(unknown)}; the splits are {list(SPLITS)}")
+        result = {s: counts.get(s, 0) for s in SPLITS}
+    elif isinstance(counts, (list, tuple)) and len(counts) == 3:
+        result = dict(zip(SPLITS, counts))
+    else:
+        raise ValueError(f"counts={counts!r} must be None, a dict of {list(SPLITS)} or three integers (train, val, test)")
+    for split, n in result.items():
+        if isinstance(n, bool) or not isinstance(n, Integral) or n < 0:
+            raise ValueError(f"counts[{split!r}]={n!r} must be a non-negative integer")
+        result[split] = int(n)
+    if sum(result.values()) == 0:
+        raise ValueError(f"counts={counts!r} asks for no scans at all")
+    return result
+
+
+# ------------------------------------------------------------------------------------- workers
+
+
+def _init_worker():
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _scan_stats(scan) -> dict:
+    return {
+        "classes": [int(c) for c in scan.instance_classes],
+        "completeness": [float(c) for c in scan.completeness],
+    }
+
+
+def _build_one(job: dict) -> dict:
+    """Build and save one scan (runs in a worker); returns its statistics and build time."""
+    from .build import build_scan, sample_scan_room
+    from .rooms import RoomSamplingError
+
+    start = time.perf_counter()
+    config = PRESETS[job["preset"]]
+    for attempt in range(MAX_ROOM_ATTEMPTS):
+        try:
+            spec = sample_scan_room(room_seed(job["room_seed"], attempt), config)
+            break
+        except RoomSamplingError:
+            if attempt == MAX_ROOM_ATTEMPTS - 1:
+                raise
+    scan = build_scan(spec, config, job["scan_seed"], job["name"])
+    save_scan(scan, job["path"])
+    return {"name": job["name"], **_scan_stats(scan), "seconds": time.perf_counter() - start}
+
+
+def _check_existing(path: Path, job: dict, config_dict: dict) -> None:
+    """Raise ValueError when a valid scan at ``path`` was made with another preset or seed."""
+    meta = (read_json(sidecar_path(path)) or {}).get("meta", {})
+    if meta.get("config") != config_dict or meta.get("seed") != job["scan_seed"]:
+        raise ValueError(f"{path} exists but was made with another preset or seed than "
+                         f"preset={job['preset']!r}, seed={job['dataset_seed']}; use another out_dir, "
+                         f"delete the folder, or pass overwrite=True")
+
+
+# ------------------------------------------------------------------------------------- generate
+
+
+def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=None, workers: int = 2,
+                     progress: bool = True, overwrite: bool = False, record_run: bool = True) -> dict:
+    """Generate the train / val / test scans of ``preset`` into ``out_dir`` (see the module docstring).
+
+    Args:
+        out_dir: folder to write into (created if needed).
+        preset: a key of :data:`~priors3d.synth.build.PRESETS` (``"compact"`` or ``"tiny"``).
+        seed: non-negative integer; every scan's seeds derive from it (:func:`scan_seeds`).
+        counts: scans per split, see :func:`parse_counts`; None = :data:`DEFAULT_COUNTS` of the preset.
+        workers: processes that build scans in parallel (>= 1).
+        progress: show a tqdm progress bar.
+        overwrite: rebuild scans that already exist and are valid (default: skip them).
+        record_run: store the ``run`` block (timings, built / skipped) in ``dataset.json``.
+    Returns:
+        the summary dict: ``{"scans": {split: n}, "total_scans", "objects_per_class": {class: n},
+        "objects_per_split": {split: {class: n}}, "objects", "mean_completeness",
+        "mean_completeness_per_split", "disk_bytes", "run": {"built", "skipped", "workers",
+        "wall_time_s", "seconds_per_scan", "build_seconds_per_scan"}}``.
+    Raises:
+        ValueError naming the argument for an unknown preset, a bad seed, counts or workers, or a
+        folder holding scans made with other settings.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(preset, str) or preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not one of {sorted(PRESETS)}")
+    if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
+        raise ValueError(f"seed={seed!r} must be a non-negative integer")
+    if isinstance(workers, bool) or not isinstance(workers, Integral) or workers < 1:
+        raise ValueError(f"workers={workers!r} must be a positive integer")
+    counts = parse_counts(counts, preset)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"out_dir={str(out_dir)!r} exists and is not a folder")
+    config_dict = PRESETS[preset].to_dict()
+    start = time.perf_counter()
+
+    jobs = []
+    for split in SPLITS:
+        for i in range(counts[split]):
+            room_seed, scan_seed = scan_seeds(seed, split, i)
+            name = scan_name(split, i)
+            jobs.append({"split": split, "name": name, "path": str(out_dir / split / f"{name}.npz"),
+                         "preset": preset, "room_seed": room_seed, "scan_seed": scan_seed,
+                         "dataset_seed": int(seed)})
+    stats, todo = {}, []
+    for job in jobs:
+        path = Path(job["path"])
+        if not overwrite and is_valid_scan(path):
+            _check_existing(path, job, config_dict)
+            stats[job["name"]] = _scan_stats(load_scan(path, verify=False))
+        else:
+            todo.append(job)
+    for split in SPLITS:
+        if counts[split]:
+            (out_dir / split).mkdir(parents=True, exist_ok=True)
+
+    build_seconds = []
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"make-data {preset}", unit="scan",
+               disable=not progress)
+    try:
+        if len(todo) <= 1 or workers == 1:
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)  # the same setting as in the workers
+            try:
+                for job in todo:
+                    result = _build_one(job)
+                    stats[result["name"]] = result
+                    build_seconds.append(result["seconds"])
+                    bar.update(1)
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context,
+                                     initializer=_init_worker) as pool:
+                futures = {pool.submit(_build_one, job): job for job in todo}
+                for future in as_completed(futures):
+                    try:
+                        result = future.result()
+                    except Exception as exc:
+                        for other in futures:
+                            other.cancel()
+                        raise RuntimeError(f"building {futures[future]['path']} failed: {exc}") from exc
+                    stats[result["name"]] = result
+                    build_seconds.append(result["seconds"])
+                    bar.update(1)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+
+    summary = _summarise(out_dir, jobs, stats)
+    summary["run"] = {
+        "built": len(todo), "skipped": len(jobs) - len(todo), "workers": int(workers),
+        "wall_time_s": round(wall, 2),
+        "seconds_per_scan": round(wall / len(todo), 3) if todo else None,
+        "build_seconds_per_scan": round(float(np.mean(build_seconds)), 3) if build_seconds else None,
+    }
+    record = {
+        "format": "priors3d.dataset", "generator": "priors3d.synth.dataset", "preset": preset,
+        "config": config_dict, "seed": int(seed), "counts": counts,
+        "scans": {s: [j["name"] for j in jobs if j["split"] == s] for s in SPLITS},
+        "summary": summary if record_run else {k: v for k, v in summary.items() if k != "run"},
+    }
+    write_json(out_dir / DATASET_FILE, record)
+    return summary
+
+
+def _summarise(out_dir: Path, jobs: list, stats: dict) -> dict:
+    per_split = {s: {c: 0 for c in THING_NAMES} for s in SPLITS}
+    completeness = {s: [] for s in SPLITS}
+    names = {c.id: c.name for c in CLASSES}
+    disk = 0
+    for job in jobs:
+        entry = stats[job["name"]]
+        for cls in entry["classes"]:
+            per_split[job["split"]][names[cls]] += 1
+        completeness[job["split"]] += entry["completeness"]
+        path = Path(job["path"])
+        disk += path.stat().st_size + sidecar_path(path).stat().st_size
+    total = {c: sum(per_split[s][c] for s in SPLITS) for c in THING_NAMES}
+    every = [v for s in SPLITS for v in completeness[s]]
+    return {
+        "scans": {s: sum(j["split"] == s for j in jobs) for s in SPLITS},
+        "total_scans": len(jobs),
+        "objects_per_class": total,
+        "objects_per_split": per_split,
+        "objects": sum(total.values()),
+        "mean_completeness": round(float(np.mean(every)), 4) if every else None,
+        "mean_completeness_per_split": {s: round(float(np.mean(v)), 4) if v else None for s, v in completeness.items()},
+        "disk_bytes": int(disk),
+    }
+
+
+def format_summary(summary: dict, out_dir=None) -> str:
+    """The summary as a small plain-text table (what ``make-data`` prints)."""
+    splits = [s for s in SPLITS]
+    width = 12
+    lines = []
+    if out_dir is not None:
+        lines.append(f"dataset in {out_dir}")
+    lines.append(f"{'':<12}" + "".join(f"{s:>{width}}" for s in splits) + f"{'total':>{width}}")
+    lines.append(f"{'scans':<12}" + "".join(f"{summary['scans'][s]:>{width}}" for s in splits)
+                 + f"{summary['total_scans']:>{width}}")
+    for cls in THING_NAMES:
+        lines.append(f"{cls:<12}" + "".join(f"{summary['objects_per_split'][s][cls]:>{width}}" for s in splits)
+                     + f"{summary['objects_per_class'][cls]:>{width}}")
+    lines.append(f"{'objects':<12}" + "".join(f"{sum(summary['objects_per_split'][s].values()):>{width}}" for s in splits)
+                 + f"{summary['objects']:>{width}}")
+
+    def pct(v):
+        return "-" if v is None else f"{v * 100:.1f} %"
+
+    lines.append(f"{'complete.':<12}" + "".join(f"{pct(summary['mean_completeness_per_split'][s]):>{width}}" for s in splits)
+                 + f"{pct(summary['mean_completeness']):>{width}}")
+    lines.append(f"disk: {summary['disk_bytes'] / 1e6:.1f} MB")
+    run = summary.get("run")
+    if run:
+        per = "-" if run["seconds_per_scan"] is None else f"{run['seconds_per_scan']:.2f} s"
+        core = "-" if run["build_seconds_per_scan"] is None else f"{run['build_seconds_per_scan']:.2f} s"
+        lines.append(f"built {run['built']}, skipped {run['skipped']} (already valid); wall time "
+                     f"{run['wall_time_s']:.1f} s with {run['workers']} worker(s); {per} per built scan "
+                     f"(wall), {core} per scan per worker")
+    return "\n".join(lines)
