@@ -8,7 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "write_json", "read_json", "save_npz", "sha256_file"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "write_json", "read_json", "save_npz", "sha256_file", "check_keys"]
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
@@ -81,3 +81,14 @@ def sha256_file(path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def check_keys(data, keys, name: str = "data") -> dict:
+    """Check that a dict read from JSON has exactly ``keys``; raises ValueError naming what is missing
+    or unknown (the shared check of every ``from_dict``)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{name} must be a dict, got {type(data).__name__}")
+    missing, unknown = set(keys) - set(data), set(data) - set(keys)
+    if missing or unknown:
+        raise ValueError(f"{name}: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
+    return data

@@ -85,6 +85,7 @@ import numpy as np
 import trimesh
 
 from ..classes import THING_NAMES, class_by_name
+from ..io import check_keys
 
 __all__ = [
     "FurnitureSpec",
@@ -260,12 +261,7 @@ class FurnitureSpec:
     @classmethod
     def from_dict(cls, data: dict) -> FurnitureSpec:
         """Inverse of :meth:`to_dict`; raises ValueError naming a missing or unknown key."""
-        keys = {"class_name", "params", "colours", "rotation_quarter_turns", "position", "z_offset", "seed"}
-        if not isinstance(data, dict):
-            raise ValueError(f"data must be a dict, got {type(data).__name__}")
-        missing, unknown = keys - set(data), set(data) - keys
-        if missing or unknown:
-            raise ValueError(f"data: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
+        check_keys(data, {"class_name", "params", "colours", "rotation_quarter_turns", "position", "z_offset", "seed"})
         return cls(
             class_name=data["class_name"],
             params=dict(data["params"]),

@@ -73,6 +73,7 @@ import numpy as np
 import trimesh
 
 from ..classes import THING_NAMES, class_by_name
+from ..io import check_keys
 from .furniture import FurnitureSpec, build_furniture, sample_furniture
 
 __all__ = [
@@ -243,12 +244,7 @@ class SceneSpec:
     @classmethod
     def from_dict(cls, data: dict) -> SceneSpec:
         """Inverse of :meth:`to_dict`; raises ValueError naming missing or unknown keys."""
-        keys = {"size", "height", "floor_colour", "wall_colour", "objects", "seed"}
-        if not isinstance(data, dict):
-            raise ValueError(f"data must be a dict, got {type(data).__name__}")
-        missing, unknown = keys - set(data), set(data) - keys
-        if missing or unknown:
-            raise ValueError(f"data: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
+        check_keys(data, {"size", "height", "floor_colour", "wall_colour", "objects", "seed"})
         return cls(
             size=tuple(data["size"]),
             height=data["height"],
