@@ -39,6 +39,7 @@ from .io import atomic_write_text, read_json, write_json
 __all__ = ["reproduce", "render_report"]
 
 KERNEL = "priors3d"
+CELL_TIMEOUT_S = 900  # a stalled cell ends its notebook's step instead of the whole run
 LIB_DIR = Path(__file__).resolve().parent
 REPO_DIR = LIB_DIR.parents[1]
 
@@ -81,6 +82,7 @@ def _notebook_step(notebook: Path, out: Path, quick: bool) -> Step:
         partial = executed.with_name(f".partial.{executed.name}")
         papermill.execute_notebook(
             str(notebook), str(partial), kernel_name=KERNEL, cwd=str(notebook.parent), progress_bar=False,
+            execution_timeout=CELL_TIMEOUT_S,
             parameters={"QUICK": quick, "METRICS_PATH": str(metrics.resolve())},
         )
         os.replace(partial, executed)
