@@ -234,18 +234,12 @@ def _parse_header(f, path, file_size: int) -> SensHeader:
     vals = _HEADER_FIXED.unpack(_read_exact(f, _HEADER_FIXED.size, path, "header"))
     mats = [np.array(vals[16 * i:16 * (i + 1)], dtype=np.float64).reshape(4, 4) for i in range(4)]
     color_comp, depth_comp, cw, ch, dw, dh, depth_shift, num_frames = vals[64:]
-    if color_comp not in COLOR_COMPRESSION:
-        raise _err(path, "color_compression_type", color_comp, f"is not a known code {sorted(COLOR_COMPRESSION)}")
-    if color_comp not in _COLOR_SUPPORTED:
-        raise _err(path, "color_compression_type", color_comp,
-                   f"({COLOR_COMPRESSION[color_comp]}) is not supported; supported: "
-                   f"{[COLOR_COMPRESSION[c] for c in _COLOR_SUPPORTED]}")
-    if depth_comp not in DEPTH_COMPRESSION:
-        raise _err(path, "depth_compression_type", depth_comp, f"is not a known code {sorted(DEPTH_COMPRESSION)}")
-    if depth_comp not in _DEPTH_SUPPORTED:
-        raise _err(path, "depth_compression_type", depth_comp,
-                   f"({DEPTH_COMPRESSION[depth_comp]}) is not supported; supported: "
-                   f"{[DEPTH_COMPRESSION[c] for c in _DEPTH_SUPPORTED]}")
+    for field, code, names, supported in (("color_compression_type", color_comp, COLOR_COMPRESSION, _COLOR_SUPPORTED),
+                                          ("depth_compression_type", depth_comp, DEPTH_COMPRESSION, _DEPTH_SUPPORTED)):
+        if code not in names:
+            raise _err(path, field, code, f"is not a known code {sorted(names)}")
+        if code not in supported:
+            raise _err(path, field, code, f"({names[code]}) is not supported; supported: {[names[c] for c in supported]}")
     for name, value in (("color_width", cw), ("color_height", ch), ("depth_width", dw), ("depth_height", dh)):
         _check_size(path, name, value)
     if cw * ch > MAX_IMAGE_PIXELS:
