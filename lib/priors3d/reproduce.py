@@ -158,6 +158,42 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
     return Step(f"make-data {preset}", [settings], [record], run)
 
 
+#: 3D-SIS variants the main job trains at once, each a process with one torch thread. On the 2-core machine
+#: the convolutions of one run use the second thread poorly: geo and geo+5views took 455 s and 988 s one
+#: after the other with two threads each, and 800 s and 1286 s side by side with one thread each, about
+#: 1.3 times the work per second.
+PARALLEL_TRAININGS = 2
+
+
+def _train_variants(data_dir: Path, models: Path, recipe: str, variants) -> None:
+    """``python -m priors3d train sis`` for each variant, ``PARALLEL_TRAININGS`` at a time.
+
+    ``variants`` come cheapest first (as :data:`priors3d.train.sis.VARIANTS`: more views cost more), and
+    start in reverse order, so the longest runs do not finish last.
+    Each run resumes from its checkpoint and logs to ``models/sis_<variant>_train.log``; a failed run
+    raises with the path of its log once the others have finished.
+    """
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    models.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def train(variant: str) -> str | None:
+        command = [sys.executable, "-m", "priors3d", "train", "sis", "--preset", recipe, "--data-dir", str(data_dir),
+                   "--out", str(models), "--variant", variant, "--resume", "--no-progress"]
+        log = models / f"sis_{variant}_train.log"
+        with open(log, "w") as handle:
+            code = subprocess.run(command, env=env, stdout=handle, stderr=subprocess.STDOUT).returncode
+        return None if code == 0 else f"{variant} (exit {code}, see {log})"
+
+    with ThreadPoolExecutor(max_workers=PARALLEL_TRAININGS) as pool:
+        failed = [f for f in pool.map(train, reversed(variants)) if f]
+    if failed:
+        raise RuntimeError(f"3D-SIS training failed: {'; '.join(failed)}")
+
+
 def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
     """Train the 2D encoder, train every 3D-SIS variant, evaluate them (Chapter 3's tables)."""
     from .train.sis import VARIANTS
@@ -174,14 +210,10 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
         train_enet(data_dir, models, resume=True, progress=False, **kwargs)
 
     steps = [Step("train enet", [{"recipe": recipe, "steps": enet_steps}], [models / "enet.pt"], train_enet_step)]
-    for variant in VARIANTS:
-        def train_step(variant=variant):
-            from .train.sis import train_sis
-
-            train_sis(data_dir, models, variant=variant, recipe=recipe, enet_path=models / "enet.pt", resume=True,
-                      progress=False)
-
-        steps.append(Step(f"train sis {variant}", [{"recipe": recipe}], [models / f"sis_{variant}.pt"], train_step))
+    variants = tuple(VARIANTS)
+    steps.append(Step("train sis", [{"recipe": recipe, "variants": variants, "parallel": PARALLEL_TRAININGS}],
+                      [models / f"sis_{v}.pt" for v in variants],
+                      lambda: _train_variants(data_dir, models, recipe, variants)))
 
     def eval_step():
         from .train.sis import evaluate_variants

@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from priors3d.geometry.boxes import box_iou, decode_boxes
+from priors3d.geometry.boxes import box_iou, decode_boxes, encode_boxes
 from priors3d.nn import (
     BoxClassifier,
     ProposalTargets,
@@ -16,6 +16,7 @@ from priors3d.nn import (
     roi_pool_3d,
     sample_proposals,
 )
+from priors3d.nn.roi import DELTA_WEIGHTS
 
 
 def slow_roi_pool(features, boxes, batch_index, scale, P):
@@ -200,6 +201,24 @@ def test_decode_detections_refines_filters_and_sorts():
     assert len(labels) == 3
     _, labels, _ = decode_detections(logits, deltas, proposals, (32, 32, 32), nms=0.2)
     assert labels.tolist() == [1, 0]  # RoIs 2 and 4 overlap (IoU 0.27), both class 0
+
+
+def test_delta_weights_scale_the_loss_and_are_undone_when_decoding():
+    """With weights w the head is trained towards w * d; decoding divides by w and recovers the box."""
+    w = torch.tensor(DELTA_WEIGHTS)
+    proposal = torch.tensor([[2.0, 2, 2, 8, 6, 7]])
+    gt = torch.tensor([[2.5, 1.5, 2.0, 8.5, 6.5, 8.0]])
+    d = encode_boxes(gt, proposal)
+    targets = ProposalTargets(proposal, torch.tensor([1]), torch.tensor([0]), d, torch.ones(1), torch.arange(1))
+    deltas = torch.zeros(1, 3, 6)
+    deltas[0, 1] = w * d[0]
+    logits = torch.tensor([[-5.0, 5.0, -5.0, -5.0]])
+    assert classifier_losses(logits, deltas, targets, delta_weights=DELTA_WEIGHTS)["loss_box"] == 0
+    assert classifier_losses(logits, deltas, targets)["loss_box"] > 0
+    boxes, _, _ = decode_detections(logits, deltas, proposal, (16, 16, 16), delta_weights=DELTA_WEIGHTS)
+    torch.testing.assert_close(boxes, gt)
+    with pytest.raises(ValueError, match="delta_weights"):
+        decode_detections(logits, deltas, proposal, (16, 16, 16), delta_weights=(1.0, 1.0, 0.0, 1, 1, 1))
 
 
 def test_decode_detections_keeps_the_best_object_class_when_background_wins():

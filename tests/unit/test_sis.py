@@ -109,11 +109,13 @@ def test_mask_crops_equal_whole_volume_pass():
     boxes = torch.tensor([[2.3, 3.0, 1.5, 9.1, 8.0, 7.2], [0.0, 0.0, 0.0, 4.0, 5.0, 3.0], [12.5, 10.0, 9.0, 20.0, 18.0, 16.0]])
     classes = torch.tensor([1, 3, 0])
     assert net.radius == 4
-    for (lo, crop), box, c in zip(box_mask_logits(net, geometry, color, boxes, classes), boxes, classes):
-        wlo, whi = box_window(box, geometry.shape[1:])
-        assert tuple(lo) == wlo
-        expected = full[c][tuple(slice(a, b) for a, b in zip(wlo, whi))]
-        torch.testing.assert_close(crop, expected, atol=1e-5, rtol=1e-5)
+    # one small box: a padded crop; three times the three boxes: their windows outgrow the volume, one pass
+    for boxes, classes in ((boxes[1:2], classes[1:2]), (boxes, classes), (boxes.repeat(3, 1), classes.repeat(3))):
+        for (lo, crop), box, c in zip(box_mask_logits(net, geometry, color, boxes, classes), boxes, classes):
+            wlo, whi = box_window(box, geometry.shape[1:])
+            assert tuple(lo) == wlo
+            expected = full[c][tuple(slice(a, b) for a, b in zip(wlo, whi))]
+            torch.testing.assert_close(crop, expected, atol=1e-5, rtol=1e-5)
 
 
 def test_box_window_rounds_outwards_and_clips():

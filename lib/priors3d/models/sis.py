@@ -35,7 +35,20 @@ Reductions against Table 3.8, each to fit a 2-core CPU (the structure is kept):
   sees eight times more positives at no measurable cost; recall at IoU 0.5 rose from 0.12 to 0.22 (300
   steps, amodal boxes, no BatchNorm).
 - The classifier pools every RoI from the second (last) feature map, as Table 3.8's cls_1 reads the end
-  of the backbone.
+  of the backbone. Its box deltas are scaled by :data:`priors3d.nn.roi.DELTA_WEIGHTS` (Faster R-CNN's
+  target normalisation; the reference has none), without which the refinement barely learns in our
+  schedule.
+- **Test-time NMS**: the RPN keeps its training threshold 0.7 at test and passes 300 proposals to the
+  classifier; the dissertation's test threshold 0.3 is applied per class to the final detections
+  (``detection_nms``), the Faster R-CNN arrangement. With NMS 0.3 on the proposals (64 kept), the
+  objectness ranking alone decided which overlapping proposal survived, and it often kept a worse
+  localised one: on 12 validation scans, proposal recall at IoU 0.5 was 0.51 after NMS 0.3 against 0.70
+  after NMS 0.7 (0.95 over all decoded anchors). Same trained geo model, 20 validation scans: detection
+  mAP@0.5 0.15 with NMS 0.3 on the proposals, 0.22 with this arrangement.
+- **64 RoIs per scan** for the classifier (``cls_batch``; the dissertation: 16). The classifier learns
+  slowest of the three parts, and RoIs are cheap once the backbone has run. Geo+5views, full compact
+  schedule, 20 validation scans: detection mAP@0.5 0.25 with 16, 0.29 with 64; mask mAP@0.5 0.41 and
+  0.51 (geo: 0.33 / 0.32 and 0.20 / 0.27; runs of this length differ by a few points from seed noise).
 - The mask loss weights object voxels 3:1 (``mask_pos_weight``; see :meth:`SIS3D._mask_loss`).
 - Ground-truth boxes are the boxes of the objects' *observed* surface voxels, as ScanNet's annotations
   are (:func:`priors3d.data.datasets.detection_sample`); the amodal boxes of the complete objects are
@@ -61,8 +74,8 @@ from ..nn.anchors import kmeans_anchor_sizes, split_anchor_sizes
 from ..nn.backprojection import backproject_features
 from ..nn.blocks import Bottleneck3d, conv_relu
 from ..nn.mask import MaskBackbone, box_mask_logits, mask_targets
-from ..nn.roi import (BoxClassifier, ProposalTargets, classifier_losses, decode_detections, roi_pool_3d,
-                      sample_proposals)
+from ..nn.roi import (DELTA_WEIGHTS, BoxClassifier, ProposalTargets, classifier_losses, decode_detections,
+                      roi_pool_3d, sample_proposals)
 from ..nn.rpn import RegionProposalNetwork
 
 __all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "STAGES"]
@@ -98,13 +111,15 @@ class SISConfig:
     rpn_negative: float = 0.15
     rpn_batch: int = 512
     rpn_nms_train: float = 0.7
-    rpn_nms_test: float = 0.3
+    rpn_nms_test: float = 0.7
     rpn_post_nms_train: int = 128
-    rpn_post_nms_test: int = 64
-    # classifier proposals (Section 3.6: 16 per scan)
-    cls_batch: int = 16
+    rpn_post_nms_test: int = 300
+    # classifier proposals (Section 3.6: 16 per scan; 64 here) and its detections
+    cls_batch: int = 64
     cls_fg_threshold: float = 0.5
     cls_bg_threshold: tuple = (0.0, 0.2)
+    classifier_delta_weights: tuple = DELTA_WEIGHTS
+    detection_nms: float = 0.3
     # masks (Section 3.5.4)
     mask_batch: int = 16
     mask_iou: float = 0.5
@@ -124,7 +139,7 @@ class SISConfig:
         if unknown:
             raise ValueError(f"unknown SISConfig keys {sorted(unknown)}; expected a subset of {sorted(names)}")
         kw = dict(d)
-        for key in ("geometry_widths", "classifier_hidden", "cls_bg_threshold"):
+        for key in ("geometry_widths", "classifier_hidden", "cls_bg_threshold", "classifier_delta_weights"):
             if key in kw:
                 kw[key] = tuple(kw[key])
         return cls(**kw)
@@ -255,7 +270,7 @@ class SIS3D(nn.Module):
         Returns:
             a dict of scalar tensors: ``loss_rpn_cls``, ``loss_rpn_box`` (summed over the batch's sampled
             anchors and divided by their number); from stage "classifier" on also ``loss_cls``,
-            ``loss_box`` (over the batch's sampled RoIs, 16 per scan); in stage "mask" also ``loss_mask``
+            ``loss_box`` (over the batch's sampled RoIs, ``cls_batch`` per scan); in stage "mask" also ``loss_mask``
             (mean over scans).
         """
         if stage not in STAGES:
@@ -281,7 +296,7 @@ class SIS3D(nn.Module):
         batch_index = torch.cat([torch.full((len(t),), b, dtype=torch.long) for b, t in enumerate(targets)])
         pooled = roi_pool_3d(features[-1], merged.boxes, batch_index, spatial_scale=1.0 / cfg.stride)
         logits, deltas = self.classifier(pooled)
-        losses.update(classifier_losses(logits, deltas, merged))
+        losses.update(classifier_losses(logits, deltas, merged, delta_weights=cfg.classifier_delta_weights))
         if stage == "mask":
             terms = [self._mask_loss(s, c, p.boxes, generator)
                      for s, c, p in zip(samples, colors, proposals)]
@@ -319,8 +334,9 @@ class SIS3D(nn.Module):
     def predict(self, sample: DetectionSample, with_masks: bool = True) -> Detections:
         """Detect objects in a whole scan or chunk in one forward pass (Section 3.9).
 
-        Proposals (NMS 0.3), RoI classification with class-specific box refinement, detections with a class
-        probability above ``score_threshold`` (low, so that average precision sees the whole ranking), and,
+        Proposals (NMS ``rpn_nms_test``, 0.7, keeping ``rpn_post_nms_test``, 300), RoI classification with
+        class-specific box refinement, detections with a class probability above ``score_threshold`` (low,
+        so that average precision sees the whole ranking) reduced by per-class NMS (``detection_nms``), and,
         if ``with_masks``, each detection's mask: its class channel inside its box, above ``mask_threshold``.
         """
         was_training = self.training
@@ -337,7 +353,8 @@ class SIS3D(nn.Module):
                                  spatial_scale=1.0 / cfg.stride)
             logits, deltas = self.classifier(pooled)
             boxes, labels, scores = decode_detections(logits, deltas, props.boxes, shape,
-                                                      score_threshold=cfg.score_threshold)
+                                                      score_threshold=cfg.score_threshold, nms=cfg.detection_nms,
+                                                      delta_weights=cfg.classifier_delta_weights)
             masks = None
             if with_masks:
                 masks = torch.zeros((len(boxes),) + shape, dtype=torch.bool, device=geometry.device)

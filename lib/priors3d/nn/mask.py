@@ -12,7 +12,8 @@ depends only on the input within ``radius`` voxels of it (:func:`priors3d.nn.blo
 Running the backbone on the box's window padded by that radius therefore gives exactly the values a
 whole-volume pass gives inside the box (zero padding at the volume border is the same in both), at a
 fraction of the cost; the public 3D-SIS code also runs its mask network on input crops. A test checks the
-equality.
+equality. When the padded windows of a batch of boxes hold more voxels than the volume (many large
+boxes, as in training), :func:`box_mask_logits` runs the backbone once on the whole volume instead.
 
 Box windows: a box (x0, y0, z0, x1, y1, z1) in voxel units covers the voxels ``floor(x0) .. ceil(x1) - 1``
 per axis (those its interval touches), clipped to the volume.
@@ -95,16 +96,24 @@ def box_mask_logits(backbone: MaskBackbone, geometry, color, boxes, classes) -> 
     """
     shape = geometry.shape[1:]
     pad = backbone.radius
+    if color is None or backbone.color is None:
+        color = None
+    windows = [(box_window(box, shape), box_window(box, shape, pad)) for box in boxes]
+    padded_voxels = sum(math.prod(h - l for l, h in zip(plo, phi)) for _, (plo, phi) in windows)
+    whole = None
+    if padded_voxels >= math.prod(shape):  # one pass over the volume is cheaper, and equal inside the boxes
+        whole = backbone(geometry[None], None if color is None else color[None])[0]
     out = []
-    for box, cls in zip(boxes, classes):
-        lo, hi = box_window(box, shape)
+    for ((lo, hi), (plo, phi)), cls in zip(windows, classes):
         if any(h <= l for l, h in zip(lo, hi)):
             out.append((lo, geometry.new_zeros((0, 0, 0))))
             continue
-        plo, phi = box_window(box, shape, pad)
+        if whole is not None:
+            out.append((lo, whole[(int(cls),) + tuple(slice(l, h) for l, h in zip(lo, hi))]))
+            continue
         window = tuple(slice(a, b) for a, b in zip(plo, phi))
         g = geometry[(slice(None),) + window][None]
-        c = None if color is None or backbone.color is None else color[(slice(None),) + window][None]
+        c = None if color is None else color[(slice(None),) + window][None]
         logits = backbone(g, c)[0, int(cls)]
         inner = tuple(slice(l - p, h - p) for l, h, p in zip(lo, hi, plo))
         out.append((lo, logits[inner]))
