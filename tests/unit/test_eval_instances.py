@@ -207,6 +207,10 @@ def test_average_precision_hand_computed_cases():
     assert average_precision([], [], 3) == 0.0
     assert math.isnan(average_precision([], [], 0))
     assert math.isnan(average_precision([0.4], [False], 0))
+    # perfect rankings never exceed 1 (nine TPs summed to 1.0000000000000002 before the clip, and the
+    # AP table rejected it)
+    perfect = [average_precision(np.linspace(1, 0.1, n), np.ones(n, bool), n) for n in range(1, 60)]
+    assert max(perfect) == 1.0 and min(perfect) > 1 - 1e-12
 
 
 def test_average_precision_matches_slow_reference():

@@ -309,7 +309,9 @@ def average_precision(scores, is_tp, num_gt: int) -> float:
     precision = np.append(tp / (scores.size - first), 1.0)
     recall = np.append(tp / num_gt, 0.0)
     padded = np.concatenate([recall[:1], recall, [0.0]])
-    return float(precision @ ((padded[:-2] - padded[2:]) / 2))
+    # The weights sum to at most 1 and precision is at most 1, but in floating point the sum can land an
+    # ulp above 1 (nine true positives give 1.0000000000000002), so it is clipped.
+    return float(min(precision @ ((padded[:-2] - padded[2:]) / 2), 1.0))
 
 
 def match_predictions(iou, ignore_fraction, threshold: float) -> np.ndarray:
