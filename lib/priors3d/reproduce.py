@@ -160,8 +160,8 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
 
 #: 3D-SIS variants the main job trains at once, each a process with one torch thread. On the 2-core machine
 #: the convolutions of one run use the second thread poorly: geo and geo+5views took 455 s and 988 s one
-#: after the other with two threads each, and 800 s and 1286 s side by side with one thread each, about
-#: 1.3 times the work per second.
+#: after the other with two threads each (350/175/175 steps), and 800 s and 1286 s side by side with one
+#: thread each (250/250/200 steps), about 1.3 times the work per second.
 PARALLEL_TRAININGS = 2
 
 
