@@ -54,7 +54,7 @@ notebooks: setup
 
 # nbval runs the notebooks as they are; QUICK mode comes from the environment variable.
 nbval: setup
-	PRIORS3D_QUICK=1 $(PY) -m pytest --nbval-lax -p no:cacheprovider notebooks/
+	PRIORS3D_QUICK=1 $(PY) -m pytest --nbval-lax --nbval-cell-timeout=300 -p no:cacheprovider notebooks/
 
 # The main job: the whole pipeline, resumable (a second run skips finished, valid steps).
 reproduce: setup

@@ -15,6 +15,9 @@ from priors3d.teaching import BEGIN, END, student_notebook
 NOTEBOOK_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
 IDS = [p.stem for p in NOTEBOOKS]
+# A QUICK cell takes seconds; one that runs for minutes is stalled (e.g. on a widget message no front
+# end answers), and failing it names the cell instead of letting CI run into its own time limit.
+CELL_TIMEOUT_S = 300
 
 
 def test_the_lessons_exist():
@@ -59,7 +62,7 @@ def test_executes_in_quick_mode(path, tmp_path):
     metrics = tmp_path / "metrics.json"
     papermill.execute_notebook(
         str(path), str(out), kernel_name="priors3d", cwd=str(NOTEBOOK_DIR), progress_bar=False,
-        parameters={"QUICK": True, "METRICS_PATH": str(metrics)},
+        parameters={"QUICK": True, "METRICS_PATH": str(metrics)}, execution_timeout=CELL_TIMEOUT_S,
     )
     executed = nbformat.read(out, as_version=4)
     for i, cell in enumerate(executed.cells):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from priors3d.geometry.grid import VoxelGrid
-from priors3d.viz import box_outline, new_plotter, room_camera, voxel_cubes
+from priors3d.viz import box_outline, interact, new_plotter, room_camera, voxel_cubes
 
 
 def test_voxel_cubes_one_cube_per_voxel_with_its_colour():
@@ -33,3 +33,28 @@ def test_room_camera_looks_at_the_room_middle():
     np.testing.assert_allclose(focus, (3.0, 4.0, 0.3))
     assert position[2] > 2.5 and position[1] < 2.0 and tuple(up) == pytest.approx((0, 0, 1))
     p.close()
+
+
+def test_interact_headless_calls_once_with_the_widget_values():
+    import ipywidgets
+
+    calls = []
+    result = interact(lambda a, b, c: calls.append((a, b, c)) or "drawn",
+                      a=ipywidgets.IntSlider(value=3, min=0, max=9), b=ipywidgets.fixed("kept"), c=0.5)
+    assert calls == [(3, "kept", 0.5)] and result == "drawn"
+    assert interact(lambda a: calls.append(a), draw_headless=False, a=ipywidgets.IntSlider(value=1)) is None
+    assert len(calls) == 1
+    with pytest.raises(TypeError, match="function must be callable"):
+        interact("explore", a=1)
+
+
+def test_interact_live_hands_over_to_ipywidgets(monkeypatch):
+    import ipywidgets
+
+    import priors3d.viz.widgets as widgets_module
+
+    monkeypatch.setattr(widgets_module, "is_live_jupyter", lambda: True)
+    seen = []
+    monkeypatch.setattr(ipywidgets, "interact", lambda f, **controls: seen.append(sorted(controls)) or "widget")
+    assert interact(lambda a: None, draw_headless=False, a=ipywidgets.IntSlider(value=1)) == "widget"
+    assert seen == [["a"]]
