@@ -49,6 +49,12 @@ Reductions against Table 3.8, each to fit a 2-core CPU (the structure is kept):
   slowest of the three parts, and RoIs are cheap once the backbone has run. Geo+5views, full compact
   schedule, 20 validation scans: detection mAP@0.5 0.25 with 16, 0.29 with 64; mask mAP@0.5 0.41 and
   0.51 (geo: 0.33 / 0.32 and 0.20 / 0.27; runs of this length differ by a few points from seed noise).
+- **Classifier background at IoU [0, 0.5)** (``cls_bg_threshold``; the reference: [0, 0.2)), Fast R-CNN's
+  range, so that the classifier learns to reject boxes that overlap an object only loosely. With the
+  reference's range, proposals at IoU 0.2-0.5 are never trained and many pass as detections: they survive
+  the RPN's NMS 0.7 (the reference's test NMS of 0.1 removed them instead). Measured by retraining the
+  classifier of a trained geo+5views model for 200 steps, [0, 0.2) against [0, 0.5): detection mAP@0.5
+  on the validation scans 0.35 / 0.41, on the test scans 0.28 / 0.37.
 - The mask loss weights object voxels 3:1 (``mask_pos_weight``; see :meth:`SIS3D._mask_loss`).
 - Ground-truth boxes are the boxes of the objects' *observed* surface voxels, as ScanNet's annotations
   are (:func:`priors3d.data.datasets.detection_sample`); the amodal boxes of the complete objects are
@@ -117,7 +123,7 @@ class SISConfig:
     # classifier proposals (Section 3.6: 16 per scan; 64 here) and its detections
     cls_batch: int = 64
     cls_fg_threshold: float = 0.5
-    cls_bg_threshold: tuple = (0.0, 0.2)
+    cls_bg_threshold: tuple = (0.0, 0.5)
     classifier_delta_weights: tuple = DELTA_WEIGHTS
     detection_nms: float = 0.3
     # masks (Section 3.5.4)

@@ -155,7 +155,8 @@ def sample_proposals(
         gt_boxes: (G, 6) ground-truth boxes; gt_labels: (G,) int64 thing index 0..K-1.
         batch_size: RoIs per scan. fg_fraction: at most ``round(batch_size * fg_fraction)`` foreground.
         fg_threshold: foreground when the best IoU >= this (0.5).
-        bg_threshold: background when the best IoU lies in [lo, hi) ((0.0, 0.2)).
+        bg_threshold: background when the best IoU lies in [lo, hi) ((0.0, 0.2), the reference's;
+            :class:`~priors3d.models.sis.SISConfig` uses (0.0, 0.5)).
         add_gt: append the ground-truth boxes to the candidates (the reference's USE_GT).
         generator: CPU ``torch.Generator`` (None: torch's global RNG). num_classes: K (background = K).
 
