@@ -3,7 +3,7 @@
 
 from .scenes import (box_outline, is_live_jupyter, jupyter_backend, new_plotter, points_to_pyvista, room_camera, show,
                      to_pyvista, voxel_cubes)
-from .widgets import control_values, interact
+from .widgets import interact
 
 __all__ = ["is_live_jupyter", "jupyter_backend", "new_plotter", "points_to_pyvista", "show", "to_pyvista",
-           "voxel_cubes", "box_outline", "room_camera", "interact", "control_values"]
+           "voxel_cubes", "box_outline", "room_camera", "interact"]

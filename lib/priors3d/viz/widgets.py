@@ -13,10 +13,10 @@ from collections.abc import Callable
 
 from .scenes import is_live_jupyter
 
-__all__ = ["interact", "control_values"]
+__all__ = ["interact"]
 
 
-def control_values(controls: dict) -> dict:
+def _control_values(controls: dict) -> dict:
     """Each control's current value: a widget's or ``ipywidgets.fixed``'s ``.value``, else the object."""
     return {name: getattr(control, "value", control) for name, control in controls.items()}
 
@@ -38,4 +38,4 @@ def interact(function: Callable, *, draw_headless: bool = True, **controls):
         import ipywidgets
 
         return ipywidgets.interact(function, **controls)
-    return function(**control_values(controls)) if draw_headless else None
+    return function(**_control_values(controls)) if draw_headless else None
