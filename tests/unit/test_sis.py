@@ -14,6 +14,7 @@ from priors3d.geometry.boxes import boxes_voxels_to_metres
 from priors3d.models.sis import SIS3D, STAGES, SISConfig, anchors_from_boxes
 from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets
 from priors3d.train import sis as sis_train
+from priors3d.train.checkpoint import load_checkpoint
 
 SAMPLE = Path(__file__).resolve().parents[2] / "data_small" / "scans"
 
@@ -240,6 +241,19 @@ def test_train_resume_after_interruption_equals_straight_run(tmp_path, monkeypat
     a = sis_train.load_sis(straight["checkpoint"])
     b = sis_train.load_sis(resumed["checkpoint"])
     assert torch.equal(params(a), params(b))
+
+
+def test_recipe_divides_the_learning_rate_by_ten_for_its_last_steps(tmp_path):
+    recipe = sis_train.SISRecipe(steps=(3, 2, 2), lr=1e-3, lr_decay_steps=2)
+    assert [recipe.lr_at(s) for s in range(7)] == [1e-3] * 5 + [1e-4] * 2
+    assert sis_train.SISRecipe(steps=(1, 1, 1), lr_decay_steps=0).lr_at(2) == sis_train.SISRecipe().lr
+    with pytest.raises(ValueError, match="lr_decay_steps=-1"):
+        sis_train.SISRecipe(lr_decay_steps=-1)
+    for decayed, expected in ((0, 1e-3), (1, 1e-4)):  # the optimiser of the last step ran at that rate
+        run = sis_train.train_sis(SAMPLE, tmp_path / str(decayed), variant="geo", progress=False,
+                                  recipe=sis_train.SISRecipe(steps=(1, 1, 1), batch_size=1, lr_decay_steps=decayed))
+        state = load_checkpoint(run["checkpoint"])
+        assert [g["lr"] for g in state["optimizer"]["param_groups"]] == pytest.approx([expected])
 
 
 def test_resume_rejects_other_configuration(tmp_path):
