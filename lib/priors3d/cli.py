@@ -294,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     sis.add_argument("--variant", default="all", help="geo, geo+1view, geo+3views, geo+5views or all")
     sis.add_argument("--enet", default=None, help="trained 2D encoder (default: --out/enet.pt)")
     sis.add_argument("--steps", default=None,
-                     help="steps per stage as RPN,CLASSIFIER,MASK (default: the preset's, 250,250,200 for compact)")
+                     help="steps per stage as RPN,CLASSIFIER,MASK (default: the preset's, see "
+                          "priors3d.train.sis.RECIPES; the preset's last lr_decay_steps steps run at lr / 10)")
     sis.add_argument("--seed", type=int, default=0)
     sis.add_argument("--resume", action="store_true", help="continue from --out/sis_<variant>.pt if it exists")
     sis.add_argument("--no-progress", action="store_true", help="no progress bars")
