@@ -54,7 +54,8 @@ class SISRecipe:
     divided by 10 every 100k steps) rescaled to our schedule. Measured on geo+5views (test scans,
     detection / mask mAP@0.5): (250, 250, 200) at a constant rate 35.7 / 49.6; the same steps with the last
     100 decayed 42.7 / 42.0 (the masks get only 100 steps at the full rate); (250, 300, 250) with the last
-    100 decayed 53.9 / 54.4, in 13.4 minutes alone with two threads.
+    100 decayed 53.9 / 54.4, in 13.4 minutes alone with two threads, and 44.5 / 57.3 in the main job, which
+    trains it with one thread (the thread count alone changes the run; the README has the tables).
     """
 
     steps: tuple = (250, 300, 250)
