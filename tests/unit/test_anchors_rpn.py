@@ -135,6 +135,29 @@ def test_sample_labels_balances_and_is_reproducible():
     pos, neg = sample_labels(torch.tensor([0, 0, -1], dtype=torch.int8), 64, 0.5)
     assert len(pos) == 0 and len(neg) == 2
 
+def test_sample_labels_with_matched_boxes_gives_each_box_a_similar_share():
+    # box 0 has 200 positive anchors (a table), box 1 has 10 (a trash bin); 32 positives are drawn
+    labels = torch.tensor([1] * 210 + [0] * 100, dtype=torch.int8)
+    matched = torch.tensor([0] * 200 + [1] * 10 + [-1] * 100)
+    small_uniform, small_balanced = [], []
+    for seed in range(20):
+        pos, _ = sample_labels(labels, 64, 0.5, torch.Generator().manual_seed(seed))
+        small_uniform.append(int((matched[pos] == 1).sum()))
+        pos, neg = sample_labels(labels, 64, 0.5, torch.Generator().manual_seed(seed), matched_gt=matched)
+        assert len(pos) == 32 and len(set(pos.tolist())) == 32 and (labels[pos] == 1).all()
+        assert len(neg) == 32 and (labels[neg] == 0).all()
+        small_balanced.append(int((matched[pos] == 1).sum()))
+    assert np.mean(small_uniform) < 3  # 32 * 10 / 210 = 1.5 expected
+    assert np.mean(small_balanced) > 8  # about half the draws while box 1 lasts: nearly all its 10
+    again, _ = sample_labels(labels, 64, 0.5, torch.Generator().manual_seed(0), matched_gt=matched)
+    first, _ = sample_labels(labels, 64, 0.5, torch.Generator().manual_seed(0), matched_gt=matched)
+    assert again.tolist() == first.tolist()
+    with pytest.raises(ValueError, match="matched_gt"):
+        sample_labels(labels, 64, 0.5, matched_gt=matched[:5])
+    with pytest.raises(ValueError, match="matched_gt"):
+        sample_labels(labels, 64, 0.5, matched_gt=torch.full((310,), -1))
+
+
 
 # --- RPN ---------------------------------------------------------------------------------------------
 
@@ -200,8 +223,9 @@ def test_gt_equal_to_an_anchor_is_positive_with_zero_target():
     assert labels.tolist() == [1 if v >= 0.35 else 0 if v < 0.15 else -1 for v in iou.tolist()]
 
 
-def test_no_gt_gives_only_negatives_and_finite_loss():
-    rpn = make_rpn().train()
+@pytest.mark.parametrize("balance_boxes", [False, True])
+def test_no_gt_gives_only_negatives_and_finite_loss(balance_boxes):
+    rpn = make_rpn(balance_boxes=balance_boxes).train()
     anchors = all_anchors(rpn)
     _, labels = rpn.anchor_labels(anchors, torch.zeros(0, 6), VOLUME)
     assert (labels == 0).all()
@@ -221,8 +245,9 @@ def test_allow_border_false_ignores_anchors_leaving_the_volume():
     assert (labels[~outside] >= 0).any()
 
 
-def test_loss_falls_and_gt_objectness_rises_when_fitting_one_scene():
-    rpn = make_rpn(pre_nms_train=64, post_nms_train=16).train()  # few proposals: this test is about the loss
+@pytest.mark.parametrize("balance_boxes", [False, True])
+def test_loss_falls_and_gt_objectness_rises_when_fitting_one_scene(balance_boxes):
+    rpn = make_rpn(pre_nms_train=64, post_nms_train=16, balance_boxes=balance_boxes).train()  # few proposals: this test is about the loss
     feats = features(1)
     gt = torch.tensor([[2.0, 2, 2, 10, 10, 10], [10, 14, 6, 22, 22, 18]])
     anchors = all_anchors(rpn)

@@ -34,6 +34,15 @@ Reductions against Table 3.8, each to fit a 2-core CPU (the structure is kept):
 - **512 anchors sampled per scan** for the RPN loss (at most half positive) instead of 64: the box loss
   sees eight times more positives at no measurable cost; recall at IoU 0.5 rose from 0.12 to 0.22 (300
   steps, amodal boxes, no BatchNorm).
+- **Positive anchors drawn per box** (``rpn_balance_boxes``; 3D-SIS draws them uniformly): each box gets
+  about the same share of the sampled positives (:func:`priors3d.nn.matching.sample_labels`). A table
+  has about 200 positive anchors and a trash bin 13, so a uniform draw trains the RPN mostly on large
+  objects, and the small ones' anchors score below the thousand kept before NMS. Measured on geo+5views,
+  RPN stage only (250 steps), proposal recall at IoU 0.5 on the 20 validation scans, two seeds: 0.56 and
+  0.76 uniform, 0.71 and 0.81 per box; trash bins 0.00 / 0.24 against 0.12 / 0.47. Full compact
+  schedule, one thread, detection mAP@0.5 test / validation: geo+5views 44.5 / 52.0 uniform, 50.1 / 58.4
+  per box; geo 59.6 / 64.6 and 46.0 / 55.9, where trash bins rose (20.9 -> 64.3 on test) and bathtubs
+  and sofas fell. Single runs of this length differ by several points (see :class:`SISRecipe`).
 - The classifier pools every RoI from the second (last) feature map, as Table 3.8's cls_1 reads the end
   of the backbone. Its box deltas are scaled by :data:`priors3d.nn.roi.DELTA_WEIGHTS` (Faster R-CNN's
   target normalisation; the reference has none), without which the refinement barely learns in our
@@ -116,6 +125,7 @@ class SISConfig:
     rpn_positive: float = 0.35
     rpn_negative: float = 0.15
     rpn_batch: int = 512
+    rpn_balance_boxes: bool = True
     rpn_nms_train: float = 0.7
     rpn_nms_test: float = 0.7
     rpn_post_nms_train: int = 128
@@ -235,7 +245,8 @@ class SIS3D(nn.Module):
         self.rpn = RegionProposalNetwork(
             [w, w], anchors, stride=config.stride, hidden_channels=config.rpn_hidden,
             positive_threshold=config.rpn_positive, negative_threshold=config.rpn_negative,
-            batch_size_per_scan=config.rpn_batch, nms_train=config.rpn_nms_train, nms_test=config.rpn_nms_test,
+            batch_size_per_scan=config.rpn_batch, balance_boxes=config.rpn_balance_boxes,
+            nms_train=config.rpn_nms_train, nms_test=config.rpn_nms_test,
             post_nms_train=config.rpn_post_nms_train, post_nms_test=config.rpn_post_nms_test)
         self.classifier = BoxClassifier(w, pooled_size=4, num_classes=config.num_classes,
                                         hidden=tuple(config.classifier_hidden))

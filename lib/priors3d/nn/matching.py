@@ -90,7 +90,11 @@ def random_subset(
 
 
 def sample_labels(
-    labels: torch.Tensor, batch_size: int, positive_fraction: float, generator: torch.Generator | None = None
+    labels: torch.Tensor,
+    batch_size: int,
+    positive_fraction: float,
+    generator: torch.Generator | None = None,
+    matched_gt: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Balanced sample of labelled anchors (Section 3.6: 64 anchors per scan, at most half positive).
 
@@ -100,9 +104,14 @@ def sample_labels(
         positive_fraction: at most ``int(batch_size * positive_fraction)`` of them positive;
             negatives fill the rest (fewer when too few exist).
         generator: CPU ``torch.Generator`` for reproducible draws; None uses torch's global RNG.
+        matched_gt: (N,) int64 ground-truth index of each anchor (:class:`Matcher`'s first output), or
+            None. Given, the positives are drawn with probability inversely proportional to the number
+            of positive anchors of their box, so that every box gets about the same share: a table
+            has about 200 positive anchors and a trash bin 13, and a uniform draw trains the RPN mostly
+            on large objects. None draws the positives uniformly, as 3D-SIS does.
 
     Returns:
-        (pos_idx, neg_idx): int64 indices into ``labels``, uniform draws without replacement.
+        (pos_idx, neg_idx): int64 indices into ``labels``, draws without replacement (negatives uniform).
     """
     if not isinstance(labels, torch.Tensor) or labels.ndim != 1:
         raise ValueError(f"labels must be a 1-D tensor, got {getattr(labels, 'shape', type(labels).__name__)}")
@@ -110,8 +119,19 @@ def sample_labels(
         raise ValueError(f"batch_size={batch_size!r} must be a positive integer")
     if not 0.0 <= positive_fraction <= 1.0:
         raise ValueError(f"positive_fraction={positive_fraction!r} must lie in [0, 1]")
+    if matched_gt is not None and (not isinstance(matched_gt, torch.Tensor) or matched_gt.shape != labels.shape):
+        raise ValueError(f"matched_gt must be a tensor of the labels' shape {tuple(labels.shape)}, "
+                         f"got {getattr(matched_gt, 'shape', type(matched_gt).__name__)}")
     positives = torch.nonzero(labels == POSITIVE).flatten()
     negatives = torch.nonzero(labels == NEGATIVE).flatten()
     num_pos = min(positives.numel(), int(batch_size * positive_fraction))
     num_neg = min(negatives.numel(), int(batch_size) - num_pos)
-    return random_subset(positives, num_pos, generator), random_subset(negatives, num_neg, generator)
+    if matched_gt is None or num_pos == 0:
+        pos = random_subset(positives, num_pos, generator)
+    else:
+        box_of = matched_gt[positives]
+        if bool((box_of < 0).any()):
+            raise ValueError("matched_gt must give a ground-truth index >= 0 for every positive anchor")
+        weights = 1.0 / torch.bincount(box_of).double()[box_of]
+        pos = positives[torch.multinomial(weights.cpu(), num_pos, replacement=False, generator=generator).to(positives.device)]
+    return pos, random_subset(negatives, num_neg, generator)

@@ -93,6 +93,9 @@ class RegionProposalNetwork(nn.Module):
         positive_threshold, negative_threshold, allow_low_quality: the :class:`Matcher` (0.35 / 0.15).
         batch_size_per_scan, positive_fraction: anchors sampled per scan for the loss (64, 0.5;
             Section 3.6), jointly over levels as in the reference.
+        balance_boxes: draw the positive anchors so that each ground-truth box gets about the same
+            share of them (:func:`~priors3d.nn.matching.sample_labels` with ``matched_gt``); False
+            (3D-SIS) draws them uniformly, so large boxes, with many positive anchors, dominate.
         pre_nms_train, post_nms_train, nms_train: proposals kept before NMS, after NMS, and the NMS
             IoU threshold in training; ``*_test`` the same in evaluation. The NMS thresholds 0.7 /
             0.3 are the dissertation's (Section 3.6); the reference's benchmark config uses 0.5 / 0.1.
@@ -121,6 +124,7 @@ class RegionProposalNetwork(nn.Module):
         allow_low_quality: bool = False,
         batch_size_per_scan: int = 64,
         positive_fraction: float = 0.5,
+        balance_boxes: bool = False,
         pre_nms_train: int = 1000,
         post_nms_train: int = 300,
         nms_train: float = 0.7,
@@ -151,6 +155,7 @@ class RegionProposalNetwork(nn.Module):
         self.matcher = Matcher(positive_threshold, negative_threshold, allow_low_quality)
         self.batch_size_per_scan = int(batch_size_per_scan)
         self.positive_fraction = float(positive_fraction)
+        self.balance_boxes = bool(balance_boxes)
         self.pre_nms = {True: int(pre_nms_train), False: int(pre_nms_test)}
         self.post_nms = {True: int(post_nms_train), False: int(post_nms_test)}
         self.nms_threshold = {True: float(nms_train), False: float(nms_test)}
@@ -244,7 +249,8 @@ class RegionProposalNetwork(nn.Module):
         for b, gt in enumerate(gt_boxes):
             gt = torch.as_tensor(gt, dtype=anchors.dtype, device=anchors.device)
             matched, labels = self.anchor_labels(anchors, gt, shape)
-            pos, neg = sample_labels(labels, self.batch_size_per_scan, self.positive_fraction, generator)
+            pos, neg = sample_labels(labels, self.batch_size_per_scan, self.positive_fraction, generator,
+                                     matched_gt=matched if self.balance_boxes else None)
             sampled = torch.cat([pos, neg])
             num_sampled += sampled.numel()
             target = (labels[sampled] == POSITIVE).long()
