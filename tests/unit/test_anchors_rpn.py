@@ -135,6 +135,7 @@ def test_sample_labels_balances_and_is_reproducible():
     pos, neg = sample_labels(torch.tensor([0, 0, -1], dtype=torch.int8), 64, 0.5)
     assert len(pos) == 0 and len(neg) == 2
 
+
 def test_sample_labels_with_matched_boxes_gives_each_box_a_similar_share():
     # box 0 has 200 positive anchors (a table), box 1 has 10 (a trash bin); 32 positives are drawn
     labels = torch.tensor([1] * 210 + [0] * 100, dtype=torch.int8)
@@ -156,7 +157,6 @@ def test_sample_labels_with_matched_boxes_gives_each_box_a_similar_share():
         sample_labels(labels, 64, 0.5, matched_gt=matched[:5])
     with pytest.raises(ValueError, match="matched_gt"):
         sample_labels(labels, 64, 0.5, matched_gt=torch.full((310,), -1))
-
 
 
 # --- RPN ---------------------------------------------------------------------------------------------
@@ -247,7 +247,8 @@ def test_allow_border_false_ignores_anchors_leaving_the_volume():
 
 @pytest.mark.parametrize("balance_boxes", [False, True])
 def test_loss_falls_and_gt_objectness_rises_when_fitting_one_scene(balance_boxes):
-    rpn = make_rpn(pre_nms_train=64, post_nms_train=16, balance_boxes=balance_boxes).train()  # few proposals: this test is about the loss
+    # few proposals: this test is about the loss
+    rpn = make_rpn(pre_nms_train=64, post_nms_train=16, balance_boxes=balance_boxes).train()
     feats = features(1)
     gt = torch.tensor([[2.0, 2, 2, 10, 10, 10], [10, 14, 6, 22, 22, 18]])
     anchors = all_anchors(rpn)

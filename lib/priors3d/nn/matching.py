@@ -133,5 +133,6 @@ def sample_labels(
         if bool((box_of < 0).any()):
             raise ValueError("matched_gt must give a ground-truth index >= 0 for every positive anchor")
         weights = 1.0 / torch.bincount(box_of).double()[box_of]
-        pos = positives[torch.multinomial(weights.cpu(), num_pos, replacement=False, generator=generator).to(positives.device)]
+        picks = torch.multinomial(weights.cpu(), num_pos, replacement=False, generator=generator)
+        pos = positives[picks.to(positives.device)]
     return pos, random_subset(negatives, num_neg, generator)
