@@ -171,7 +171,8 @@ def _train_sis(args) -> int:
             s = train_sis(_data_dir(args), args.out, variant=variant, recipe=recipe, enet_path=enet,
                           seed=args.seed, resume=args.resume, progress=not args.no_progress)
             print(f"3D-SIS {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
-                  f"{s['train_seconds']:.0f} s -> {s['checkpoint']}")
+                  f"{s['train_seconds']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items())}) "
+                  f"-> {s['checkpoint']}")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -12,7 +12,7 @@ from priors3d.data.datasets import (ChunkDataset, detection_sample, geometry_inp
 from priors3d.data.prepare import make_chunk
 from priors3d.geometry.boxes import boxes_voxels_to_metres
 from priors3d.models.sis import SIS3D, STAGES, SISConfig, anchors_from_boxes
-from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets
+from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets, merge_windows
 from priors3d.train import sis as sis_train
 from priors3d.train.checkpoint import load_checkpoint
 
@@ -117,6 +117,40 @@ def test_mask_crops_equal_whole_volume_pass():
             assert tuple(lo) == wlo
             expected = full[c][tuple(slice(a, b) for a, b in zip(wlo, whi))]
             torch.testing.assert_close(crop, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_mask_logits_run_the_backbone_once_per_merged_window():
+    torch.manual_seed(0)
+    net = MaskBackbone(2, 0, num_classes=3, branch_width=4, width=6)
+    geometry = torch.randn(2, 20, 18, 16)
+    full = net(geometry[None])[0]
+    calls = []
+    net.register_forward_hook(lambda module, args, output: calls.append(tuple(output.shape[2:])))
+    overlapping = torch.tensor([[0.0, 0.0, 0.0, 4.0, 5.0, 3.0], [1.0, 0.0, 0.0, 5.0, 5.0, 3.0]])
+    apart = torch.tensor([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0], [14.0, 12.0, 10.0, 16.0, 14.0, 12.0]])
+    empty = torch.tensor([[3.0, 3.0, 3.0, 3.0, 6.0, 6.0]])
+    for boxes, passes in ((overlapping, [(9, 9, 7)]), (apart, [(6, 6, 6), (10, 10, 10)]), (empty, [])):
+        calls.clear()
+        classes = torch.arange(len(boxes)) % 3
+        result = box_mask_logits(net, geometry, None, boxes, classes)
+        assert calls == passes
+        for (lo, crop), box, c in zip(result, boxes, classes):
+            wlo, whi = box_window(box, geometry.shape[1:])
+            assert tuple(lo) == wlo
+            expected = full[c][tuple(slice(a, b) for a, b in zip(wlo, whi))]
+            if expected.numel() == 0:
+                assert crop.numel() == 0
+            else:
+                torch.testing.assert_close(crop, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_merge_windows_joins_only_where_one_window_is_no_larger():
+    a, b = ((0, 0, 0), (4, 4, 4)), ((2, 0, 0), (6, 4, 4))  # union 96 voxels <= 64 + 64
+    c = ((10, 10, 10), (12, 12, 12))  # with a and b: 12^3 voxels, far more than apart
+    d = ((5, 0, 0), (11, 4, 4))  # touches the merged a+b only after it has grown
+    assert merge_windows([a, b, c]) == [((0, 0, 0), (6, 4, 4), [0, 1]), (c[0], c[1], [2])]
+    assert merge_windows([a, d, b]) == [((0, 0, 0), (11, 4, 4), [0, 1, 2])]
+    assert merge_windows([]) == []
 
 
 def test_box_window_rounds_outwards_and_clips():
@@ -287,8 +321,13 @@ def test_cli_train_sis_steps_option(tmp_path, capsys):
     assert "--steps='2,1'" in capsys.readouterr().err
     assert main(["train", "sis", "--data-dir", str(SAMPLE), "--out", str(tmp_path), "--variant", "geo",
                  "--steps", "1,1,1", "--no-progress"]) == 0
-    log = json.loads((tmp_path / "sis_geo_train.json").read_text())["log"]
+    printed = capsys.readouterr().out
+    summary = json.loads((tmp_path / "sis_geo_train.json").read_text())
+    log = summary["log"]
     assert [r["stage"] for r in log] == list(STAGES)
+    assert all(r["seconds"] > 0 for r in log)
+    assert summary["stage_seconds"] == {r["stage"]: round(r["seconds"], 1) for r in log}
+    assert "rpn " in printed and "mask " in printed
 
 
 def test_evaluate_variants_writes_tables_and_benchmark_files_that_agree(tmp_path):

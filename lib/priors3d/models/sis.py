@@ -13,7 +13,8 @@ The model (Fig. 3.2, Table 3.8):
 3. **3D-RPN** (Section 3.5.3, :class:`priors3d.nn.rpn.RegionProposalNetwork`) on both maps, then **3D RoI
    pooling** to 4 x 4 x 4 and the **classification head** (:class:`priors3d.nn.roi.BoxClassifier`).
 4. **Mask backbone and head** (Sections 3.5.2, 3.5.4, :class:`priors3d.nn.mask.MaskBackbone`) at full
-   resolution on geometry and colour, run on each box's padded window; the box's class channel is its mask.
+   resolution on geometry and colour, run on each box's padded window (overlapping windows joined); the
+   box's class channel is its mask.
 
 Reductions against Table 3.8, each to fit a 2-core CPU (the structure is kept):
 

@@ -12,8 +12,11 @@ depends only on the input within ``radius`` voxels of it (:func:`priors3d.nn.blo
 Running the backbone on the box's window padded by that radius therefore gives exactly the values a
 whole-volume pass gives inside the box (zero padding at the volume border is the same in both), at a
 fraction of the cost; the public 3D-SIS code also runs its mask network on input crops. A test checks the
-equality. When the padded windows of a batch of boxes hold more voxels than the volume (many large
-boxes, as in training), :func:`box_mask_logits` runs the backbone once on the whole volume instead.
+equality. Boxes of the same object overlap (in training, the proposals matched to an object and the
+object's own box), so :func:`merge_windows` first joins padded windows wherever one window around two of them
+holds no more voxels than the two apart; each joint window is one backbone pass, and the values inside
+each box stay those of the whole-volume pass. When the windows still hold more voxels than the volume,
+:func:`box_mask_logits` runs the backbone once on the whole volume instead.
 
 Box windows: a box (x0, y0, z0, x1, y1, z1) in voxel units covers the voxels ``floor(x0) .. ceil(x1) - 1``
 per axis (those its interval touches), clipped to the volume.
@@ -28,7 +31,7 @@ from torch import nn
 
 from .blocks import conv3d, receptive_radius
 
-__all__ = ["MaskBackbone", "box_window", "box_mask_logits", "mask_targets"]
+__all__ = ["MaskBackbone", "box_window", "merge_windows", "box_mask_logits", "mask_targets"]
 
 
 class MaskBackbone(nn.Module):
@@ -83,8 +86,44 @@ def box_window(box, shape, pad: int = 0) -> tuple[tuple[int, int, int], tuple[in
     return lo, hi
 
 
+def _voxels(lo, hi) -> int:
+    return math.prod(max(h - l, 0) for l, h in zip(lo, hi))
+
+
+def merge_windows(windows) -> list[tuple[tuple, tuple, list[int]]]:
+    """Join voxel windows ``[lo, hi)`` where one bounding window costs no more voxels than two apart.
+
+    Args:
+        windows: a sequence of ``(lo, hi)`` pairs of 3 ints.
+    Returns:
+        ``(lo, hi, members)`` regions: each region's window contains the windows of its ``members`` (indices
+        into ``windows``, increasing), every index is in exactly one region, and no two regions could be
+        joined by the rule (the union's bounding window holds at most as many voxels as the two regions).
+    """
+    regions = []
+    for index, (lo, hi) in enumerate(windows):
+        region = (tuple(lo), tuple(hi), [index])
+        joined = True
+        while joined:  # a grown region may now join others
+            joined = False
+            for k, (olo, ohi, members) in enumerate(regions):
+                ulo = tuple(min(a, b) for a, b in zip(region[0], olo))
+                uhi = tuple(max(a, b) for a, b in zip(region[1], ohi))
+                if _voxels(ulo, uhi) <= _voxels(region[0], region[1]) + _voxels(olo, ohi):
+                    region = (ulo, uhi, sorted(members + region[2]))
+                    del regions[k]
+                    joined = True
+                    break
+        regions.append(region)
+    return regions
+
+
 def box_mask_logits(backbone: MaskBackbone, geometry, color, boxes, classes) -> list[tuple[tuple, torch.Tensor]]:
     """Mask logits of each box, in its window, from its class's channel (Section 3.5.4).
+
+    The backbone runs once per region of :func:`merge_windows` over the boxes' padded windows, or once on
+    the whole volume when the regions hold more voxels than it; either way the values inside each box are
+    those of a whole-volume pass.
 
     Args:
         backbone: a :class:`MaskBackbone`.
@@ -94,29 +133,23 @@ def box_mask_logits(backbone: MaskBackbone, geometry, color, boxes, classes) -> 
         R pairs ``(lo, logits)``: the window start (3 ints) and (dx, dy, dz) logits over
         :func:`box_window` of the box (empty windows give an empty tensor).
     """
-    shape = geometry.shape[1:]
+    shape = tuple(int(n) for n in geometry.shape[1:])
     pad = backbone.radius
     if color is None or backbone.color is None:
         color = None
-    windows = [(box_window(box, shape), box_window(box, shape, pad)) for box in boxes]
-    padded_voxels = sum(math.prod(h - l for l, h in zip(plo, phi)) for _, (plo, phi) in windows)
-    whole = None
-    if padded_voxels >= math.prod(shape):  # one pass over the volume is cheaper, and equal inside the boxes
-        whole = backbone(geometry[None], None if color is None else color[None])[0]
-    out = []
-    for ((lo, hi), (plo, phi)), cls in zip(windows, classes):
-        if any(h <= l for l, h in zip(lo, hi)):
-            out.append((lo, geometry.new_zeros((0, 0, 0))))
-            continue
-        if whole is not None:
-            out.append((lo, whole[(int(cls),) + tuple(slice(l, h) for l, h in zip(lo, hi))]))
-            continue
-        window = tuple(slice(a, b) for a, b in zip(plo, phi))
-        g = geometry[(slice(None),) + window][None]
-        c = None if color is None else color[(slice(None),) + window][None]
-        logits = backbone(g, c)[0, int(cls)]
-        inner = tuple(slice(l - p, h - p) for l, h, p in zip(lo, hi, plo))
-        out.append((lo, logits[inner]))
+    inner = [box_window(box, shape) for box in boxes]
+    out = [(lo, geometry.new_zeros((0, 0, 0))) for lo, _ in inner]
+    visible = [r for r, (lo, hi) in enumerate(inner) if all(h > l for l, h in zip(lo, hi))]
+    regions = merge_windows([box_window(boxes[r], shape, pad) for r in visible])
+    if sum(_voxels(lo, hi) for lo, hi, _ in regions) >= math.prod(shape):
+        regions = [((0, 0, 0), shape, list(range(len(visible))))]  # one pass over the volume is cheaper
+    for rlo, rhi, members in regions:
+        window = (slice(None),) + tuple(slice(a, b) for a, b in zip(rlo, rhi))
+        logits = backbone(geometry[window][None], None if color is None else color[window][None])[0]
+        for m in members:
+            r = visible[m]
+            lo, hi = inner[r]
+            out[r] = (lo, logits[(int(classes[r]),) + tuple(slice(l - o, h - o) for l, h, o in zip(lo, hi, rlo))])
     return out
 
 

@@ -153,6 +153,10 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
         seed: fixes anchors' k-means, chunks, sampling and initialisation.
         resume: continue from ``sis_<variant>.pt`` if it exists (its configuration must match).
         limit_scans: train on the first N training scans only (tests).
+
+    The summary (also in ``<out>/sis_<variant>_train.json`` with the per-step ``log``) gives
+    ``train_seconds`` of this call and ``stage_seconds``, the seconds spent in each stage's steps over the
+    whole run, resumed parts included (each log row holds its step's ``seconds``).
     """
     use_color, num_views = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
@@ -186,6 +190,7 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
         batch = [dataset_item(dataset, step * recipe.batch_size + b, seed).to(device)
                  for b in range(recipe.batch_size)]
         generator = torch.Generator().manual_seed(seed * 1_000_003 + step)
+        step_start = time.perf_counter()
         for group in optimizer.param_groups:
             group["lr"] = recipe.lr_at(step)
         losses = model.losses(batch, stage, generator=generator)
@@ -193,7 +198,8 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        row = {"step": step + 1, "stage": stage, **{k: round(v.item(), 5) for k, v in losses.items()}}
+        row = {"step": step + 1, "stage": stage, **{k: round(v.item(), 5) for k, v in losses.items()},
+               "seconds": round(time.perf_counter() - step_start, 3)}
         log.append(row)
         bar.set_postfix(stage=stage, loss=f"{loss.item():.3f}")
         bar.update(1)
@@ -203,8 +209,10 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
                             extra={"log": log})
     bar.close()
     seconds = time.perf_counter() - t0
+    stage_seconds = {stage: round(sum(r.get("seconds", 0.0) for r in log if r["stage"] == stage), 1)
+                     for stage in STAGES}
     summary = {"variant": variant, "steps": total, "resumed_from": start, "train_seconds": round(seconds, 1),
-               "checkpoint": str(path), "final_losses": log[-1] if log else {}}
+               "stage_seconds": stage_seconds, "checkpoint": str(path), "final_losses": log[-1] if log else {}}
     write_json(out / f"sis_{variant}_train.json", {**summary, "log": log})
     return summary
 
