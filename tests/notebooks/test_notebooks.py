@@ -2,6 +2,7 @@
 bottom in QUICK mode through papermill (its own asserts check what it teaches), its outputs are
 free of warnings, and its student copy stubs each exercise solution."""
 
+import json
 import re
 import subprocess
 from pathlib import Path
@@ -42,6 +43,8 @@ def test_committed_without_outputs(path):
 def test_structure(path):
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
+    raw = json.loads(path.read_text())  # nbformat.read fills in missing ids, so look at the file itself
+    assert all("id" in c for c in raw["cells"]), "every cell has an id (nbformat 4.5)"
     assert nb.metadata["kernelspec"]["name"] == "priors3d"
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert nb.cells[0].cell_type == "markdown" and nb.cells[0].source.startswith(f"# {path.stem[:2]}")
