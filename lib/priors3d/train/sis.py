@@ -155,8 +155,9 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
         limit_scans: train on the first N training scans only (tests).
 
     The summary (also in ``<out>/sis_<variant>_train.json`` with the per-step ``log``) gives
-    ``train_seconds`` of this call and ``stage_seconds``, the seconds spent in each stage's steps over the
-    whole run, resumed parts included (each log row holds its step's ``seconds``).
+    ``train_seconds`` of this call and ``stage_seconds``, the seconds of each stage's forward and backward
+    passes and updates over the whole run, resumed parts included (each log row holds its step's
+    ``seconds``; reading the chunks and writing checkpoints are left out).
     """
     use_color, num_views = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
