@@ -102,7 +102,7 @@ def _student(args) -> int:
 
 
 def _make_sample(args) -> int:
-    from .data.sample import make_sample
+    from .synth.sample import make_sample
 
     manifest = make_sample(args.out)
     print(json.dumps(json.loads(Path(manifest).read_text()), indent=2))
@@ -145,7 +145,7 @@ def _train_enet(args) -> int:
 
 
 def _data_dir(args) -> Path:
-    from .reproduce import default_data_dir
+    from .data.datasets import default_data_dir
 
     return Path(args.data_dir) if args.data_dir else default_data_dir(quick=args.preset == "quick")
 

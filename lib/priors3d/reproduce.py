@@ -36,6 +36,7 @@ from typing import Callable
 
 import numpy as np
 
+from .data.datasets import DATA_SEED, DATA_SETTINGS, DATASET_FILE, SPLITS, default_data_dir
 from .io import atomic_write_text, read_json, write_json
 
 __all__ = ["reproduce", "render_report"]
@@ -115,22 +116,7 @@ def _bench_step(out: Path, quick: bool) -> Step:
     return Step("bench fusion", [settings], [result], run)
 
 
-DATA_SEED = 0
-#: (preset, counts) of the make-data step per mode.
-DATA_SETTINGS = {
-    "full": ("compact", {"train": 160, "val": 20, "test": 20}),
-    "quick": ("tiny", {"train": 4, "val": 2, "test": 2}),
-}
 SOURCE_DIGEST_FILE = ".source_digest"
-
-
-def default_data_dir(quick: bool = False) -> Path:
-    """``$PRIORS3D_DATA_DIR`` if set, else ``~/.cache/priors3d/datasets/<preset>-seed<seed>``."""
-    env = os.environ.get("PRIORS3D_DATA_DIR")
-    if env:
-        return Path(env).expanduser()
-    preset = DATA_SETTINGS["quick" if quick else "full"][0]
-    return Path.home() / ".cache" / "priors3d" / "datasets" / f"{preset}-seed{DATA_SEED}"
 
 
 def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
@@ -138,11 +124,11 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
 
     preset, counts = DATA_SETTINGS["quick" if quick else "full"]
     data_dir = Path(data_dir).expanduser() if data_dir is not None else default_data_dir(quick)
-    record = data_dir / "dataset.json"
+    record = data_dir / DATASET_FILE
     settings = {"preset": preset, "config": PRESETS[preset].to_dict(), "seed": DATA_SEED, "counts": counts}
 
     def run():
-        from .synth.dataset import SPLITS, generate_dataset
+        from .synth.dataset import generate_dataset
 
         digest = _library_digest()
         stamp = data_dir / SOURCE_DIGEST_FILE

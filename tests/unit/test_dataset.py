@@ -8,7 +8,8 @@ from priors3d import cli
 from priors3d.classes import CLASSES
 from priors3d.data.scan import is_valid_scan, load_scan, sidecar_path
 from priors3d.io import read_json, sha256_file
-from priors3d.synth.dataset import SPLITS, format_summary, generate_dataset, parse_counts, scan_seeds
+from priors3d.data.datasets import SPLITS
+from priors3d.synth.dataset import format_summary, generate_dataset, parse_counts, scan_seeds
 
 COUNTS = (2, 1, 1)
 NAMES = {"train": ["train_0000", "train_0001"], "val": ["val_0000"], "test": ["test_0000"]}

@@ -8,8 +8,9 @@ import pytest
 import trimesh
 
 from priors3d import reproduce as rep
-from priors3d.data.sample import (SAMPLE_SCANS, default_sample_dir, load_demo_frames, make_demo_frames,
-                                  sample_scan_paths, verify_sample)
+from priors3d.data import datasets as datasets_mod
+from priors3d.data.sample import SAMPLE_SCANS, default_sample_dir, load_demo_frames, sample_scan_paths, verify_sample
+from priors3d.synth.sample import make_demo_frames
 from priors3d.data.scan import load_scan
 from priors3d.eval import point_to_mesh_distance
 from priors3d.fusion import TSDFVolume
@@ -158,10 +159,10 @@ def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkey
 
 def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
     monkeypatch.delenv("PRIORS3D_DATA_DIR", raising=False)
-    assert rep.default_data_dir().parts[-3:] == ("priors3d", "datasets", "compact-seed0")
-    assert rep.default_data_dir(quick=True).name == "tiny-seed0"
+    assert datasets_mod.default_data_dir().parts[-3:] == ("priors3d", "datasets", "compact-seed0")
+    assert datasets_mod.default_data_dir(quick=True).name == "tiny-seed0"
     monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "env"))
-    assert rep.default_data_dir() == tmp_path / "env"
+    assert datasets_mod.default_data_dir() == tmp_path / "env"
     step = rep._steps(tmp_path, True, tmp_path / "option")[0]
     assert step.name == "make-data tiny" and step.outputs == [tmp_path / "option" / "dataset.json"]
     assert step.inputs[0]["seed"] == 0 and step.inputs[0]["config"]["voxel_size"] == 0.12
@@ -187,3 +188,16 @@ def test_report_lists_forward_times_by_scan_size():
     lines = rep._forward_time_table(sis)
     rows = [line for line in lines if line.startswith("| small") or line.startswith("| big")]
     assert rows == ["| small | 40 x 40 x 40 | 64,000 | 30 | 0.50 | 1.00 |", "| big | 80 x 80 x 40 | 256,000 | 40 | 1.50 | 3.00 |"]
+
+
+def test_lesson_data_dir_falls_back_to_the_sample_with_a_note(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "missing"))
+    sample = tmp_path / "sample"
+    assert datasets_mod.lesson_data_dir(quick=True, sample_dir=sample) == sample
+    assert capsys.readouterr().out == ""
+    assert datasets_mod.lesson_data_dir(sample_dir=sample) == sample
+    assert "holds no dataset yet" in capsys.readouterr().out
+    (tmp_path / "missing").mkdir()
+    (tmp_path / "missing" / datasets_mod.DATASET_FILE).write_text("{}")
+    assert datasets_mod.lesson_data_dir(sample_dir=sample) == tmp_path / "missing"
+    assert datasets_mod.lesson_data_dir("~/elsewhere", quick=True).name == "elsewhere"

@@ -37,12 +37,12 @@ def benchmark_scan(data_dir=None) -> tuple[Scan, str]:
 
     Args:
         data_dir: dataset folder (with ``test/*.npz``); default
-            :func:`priors3d.reproduce.default_data_dir` (``~/.cache/priors3d/datasets/compact-seed0``).
+            :func:`priors3d.data.datasets.default_data_dir` (``~/.cache/priors3d/datasets/compact-seed0``).
     Returns:
         (scan, source): source is the npz path, or ``"built: compact preset, seed 0"`` when the folder
         holds no test scan (then :func:`priors3d.synth.build.build_scan` makes one, a few seconds).
     """
-    from ..reproduce import default_data_dir
+    from ..data.datasets import default_data_dir
 
     folder = Path(data_dir).expanduser() if data_dir is not None else default_data_dir()
     scans = sorted((folder / "test").glob("*.npz"))

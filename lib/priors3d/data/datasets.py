@@ -25,6 +25,7 @@ space the scan never saw.
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -41,6 +42,13 @@ from .prepare import CHUNK_SIZE_M, MAX_CHUNK_FRAMES, random_chunk
 from .scan import Scan, load_scan
 
 __all__ = [
+    "DATASET_FILE",
+    "SPLITS",
+    "DATA_SEED",
+    "DATA_SETTINGS",
+    "scan_name",
+    "default_data_dir",
+    "lesson_data_dir",
     "GEOMETRY_CHANNELS",
     "DetectionSample",
     "split_paths",
@@ -54,10 +62,51 @@ __all__ = [
 
 #: Channels of :func:`geometry_input`.
 GEOMETRY_CHANNELS = 2
-_DATASET_FILE = "dataset.json"
-_SPLITS = ("train", "val", "test")
+#: The file of a dataset folder that lists its scans per split (written by ``make-data``).
+DATASET_FILE = "dataset.json"
+#: The splits of a dataset folder, in the order their seeds are derived.
+SPLITS = ("train", "val", "test")
+#: Seed of the dataset the main job makes and the lessons read.
+DATA_SEED = 0
+#: The main job's dataset: mode -> (synthetic preset, scans per split).
+DATA_SETTINGS = {
+    "full": ("compact", {"train": 160, "val": 20, "test": 20}),
+    "quick": ("tiny", {"train": 4, "val": 2, "test": 2}),
+}
 #: Ground-truth box kinds of :func:`detection_sample` (see the module docstring).
 BOX_KINDS = ("observed", "amodal")
+
+
+def scan_name(split: str, index: int) -> str:
+    """The file stem of scan ``index`` of ``split``, e.g. ``train_0007``."""
+    return f"{split}_{index:04d}"
+
+
+def default_data_dir(quick: bool = False) -> Path:
+    """``$PRIORS3D_DATA_DIR`` if set, else ``~/.cache/priors3d/datasets/<preset>-seed<seed>`` of
+    :data:`DATA_SETTINGS` (``compact-seed0``; ``tiny-seed0`` when ``quick``)."""
+    env = os.environ.get("PRIORS3D_DATA_DIR")
+    if env:
+        return Path(env).expanduser()
+    preset = DATA_SETTINGS["quick" if quick else "full"][0]
+    return Path.home() / ".cache" / "priors3d" / "datasets" / f"{preset}-seed{DATA_SEED}"
+
+
+def lesson_data_dir(data_dir=None, quick: bool = False, sample_dir="../data_small/scans") -> Path:
+    """The dataset folder a lesson reads: ``data_dir`` if given, the committed sample in QUICK mode,
+    else the main job's dataset (:func:`default_data_dir`), falling back to the sample with a printed
+    note when that has not been made yet. ``sample_dir`` is relative to ``notebooks/``, where lessons run."""
+    if data_dir is not None:
+        return Path(data_dir).expanduser()
+    sample = Path(sample_dir)
+    if quick:
+        return sample
+    folder = default_data_dir()
+    if not (folder / DATASET_FILE).exists():
+        print(f"note: {folder} holds no dataset yet (`make reproduce` makes it); using the committed sample "
+              f"{sample}")
+        return sample
+    return folder
 
 
 def split_paths(data_dir, split: str) -> list[Path]:
@@ -66,20 +115,20 @@ def split_paths(data_dir, split: str) -> list[Path]:
     Raises a ValueError naming the folder when it holds no ``dataset.json``, the split is unknown, or a
     listed scan is missing (regenerate with ``python -m priors3d make-data``).
     """
-    if split not in _SPLITS:
-        raise ValueError(f"split={split!r} is not a split; expected one of {_SPLITS}")
+    if split not in SPLITS:
+        raise ValueError(f"split={split!r} is not a split; expected one of {SPLITS}")
     root = Path(data_dir)
-    info = read_json(root / _DATASET_FILE)
+    info = read_json(root / DATASET_FILE)
     if info is None:
-        raise ValueError(f"data_dir={str(root)!r} holds no {_DATASET_FILE}; make one with "
+        raise ValueError(f"data_dir={str(root)!r} holds no {DATASET_FILE}; make one with "
                          f"`python -m priors3d make-data --out {root}`")
     names = info.get("scans", {}).get(split)
     if names is None:
-        raise ValueError(f"{root / _DATASET_FILE} lists no split {split!r}")
+        raise ValueError(f"{root / DATASET_FILE} lists no split {split!r}")
     paths = [root / split / f"{name}.npz" for name in names]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
-        raise ValueError(f"{len(missing)} scans listed in {root / _DATASET_FILE} are missing, e.g. {missing[0]}; "
+        raise ValueError(f"{len(missing)} scans listed in {root / DATASET_FILE} are missing, e.g. {missing[0]}; "
                          f"finish the dataset with `python -m priors3d make-data --out {root}` (it resumes)")
     return paths
 

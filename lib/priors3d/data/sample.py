@@ -1,6 +1,6 @@
-"""The committed data sample in ``data_small/``, made by the project's own generator.
+"""The committed data sample in ``data_small/``: its layout, integrity check and readers.
 
-``python -m priors3d make-sample --out data_small`` writes
+:mod:`priors3d.synth.sample` makes it: ``python -m priors3d make-sample --out data_small`` writes
 
 - ``demo_frames.npz``: the demo room (:mod:`priors3d.synth.demo`) rendered along its camera loop;
 - ``scans/``: a few tiny synthetic scans made by the dataset generator
@@ -10,10 +10,6 @@
   run timings, so that it too is deterministic);
 - ``MANIFEST.json``: SHA-256 and size of every file above (paths relative to ``data_small/``, with
   ``/`` separators) and the command that made them.
-
-Writing is deterministic: the same command gives the same bytes on the same machine, which a test
-checks against the committed files. The scans are always rebuilt (never resumed), so the sample
-follows the generator's current code.
 
 ``demo_frames.npz`` holds ``depth`` (N, H, W) float32 metres, ``color`` (N, H, W, 3) uint8,
 ``mesh_id`` (N, H, W) int8 (index into the demo room's objects, -1 = nothing), ``poses`` (N, 4, 4)
@@ -26,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import intrinsics_from_fov
-from ..io import read_json, save_npz, sha256_file, write_json
+from ..io import read_json, sha256_file
+from .datasets import SPLITS, scan_name
 
-__all__ = ["SAMPLE_FRAMES", "SAMPLE_SCANS", "sample_scan_paths", "SAMPLE_SIZE", "make_sample", "make_demo_frames",
-           "make_sample_scans", "load_demo_frames", "verify_sample", "default_sample_dir"]
+__all__ = ["SAMPLE_FRAMES", "SAMPLE_SCANS", "sample_scan_paths", "SAMPLE_SIZE", "load_demo_frames", "verify_sample",
+           "default_sample_dir"]
 
 SAMPLE_FRAMES = 12
 #: The tiny scans in ``data_small/scans/``: arguments of :func:`priors3d.synth.dataset.generate_dataset`.
@@ -49,54 +45,9 @@ def default_sample_dir() -> Path:
 
 def sample_scan_paths(sample_dir=None) -> list[Path]:
     """The ``.npz`` files of the sample's scans (train, then val, then test), whether present or not."""
-    from ..synth.dataset import SPLITS, scan_name
-
     root = Path(sample_dir or default_sample_dir()) / SCANS_DIR
     counts = SAMPLE_SCANS["counts"]
     return [root / split / f"{scan_name(split, i)}.npz" for split in SPLITS for i in range(counts[split])]
-
-
-def make_demo_frames(out_dir) -> Path:
-    """Render only ``demo_frames.npz`` into ``out_dir``; returns its path."""
-    from ..synth.demo import demo_room, demo_trajectory
-    from ..synth.scanner import MeshScene
-
-    out_dir = Path(out_dir)
-    width, height = SAMPLE_SIZE
-    K = intrinsics_from_fov(width, height, 60.0)
-    poses = demo_trajectory(SAMPLE_FRAMES)
-    scene = MeshScene([o.mesh for o in demo_room()])
-    views = [scene.render(K, pose, width, height) for pose in poses]
-    save_npz(out_dir / FRAMES_FILE, {
-        "depth": np.stack([v["depth"] for v in views]).astype(np.float32),
-        "color": np.stack([v["color"] for v in views]).astype(np.uint8),
-        "mesh_id": np.stack([v["mesh_id"] for v in views]).astype(np.int8),
-        "poses": poses.astype(np.float64),
-        "K": K,
-    })
-    return out_dir / FRAMES_FILE
-
-
-def make_sample_scans(out_dir, workers: int = 1) -> list[Path]:
-    """Build only the sample's scans into ``out_dir/scans`` (always rebuilt); returns every file written."""
-    from ..synth.dataset import DATASET_FILE, generate_dataset
-
-    scans_dir = Path(out_dir) / SCANS_DIR
-    generate_dataset(scans_dir, workers=workers, progress=False, overwrite=True, record_run=False, **SAMPLE_SCANS)
-    paths = sample_scan_paths(out_dir)
-    return [p for npz in paths for p in (npz, npz.with_suffix(".json"))] + [scans_dir / DATASET_FILE]
-
-
-def make_sample(out_dir, workers: int = 1) -> Path:
-    """Write the whole sample (demo frames, scans) into ``out_dir`` and its manifest; returns the
-    manifest path. ``workers`` processes build the scans (1: in this process, the default, since
-    three tiny scans take about two seconds)."""
-    out_dir = Path(out_dir)
-    written = [make_demo_frames(out_dir)] + make_sample_scans(out_dir, workers=workers)
-    files = {}
-    for path in written:
-        files[path.relative_to(out_dir).as_posix()] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
-    return write_json(out_dir / MANIFEST_FILE, {"generated_by": COMMAND, "files": files})
 
 
 def verify_sample(sample_dir=None) -> list[str]:

@@ -47,21 +47,20 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import CLASSES
+from ..data.datasets import DATASET_FILE, SPLITS, scan_name
 from ..data.scan import is_valid_scan, load_scan, save_scan, sidecar_path
 from ..io import read_json, write_json
 from .build import PRESETS
 
-__all__ = ["SPLITS", "DEFAULT_COUNTS", "DATASET_FILE", "scan_seeds", "parse_counts", "generate_dataset",
+__all__ = ["DEFAULT_COUNTS", "scan_seeds", "parse_counts", "generate_dataset",
            "format_summary"]
 
-SPLITS = ("train", "val", "test")
 #: Scans per split for each preset. Compact: about 1.1-1.5 s per scan and core, so 200 scans take
 #: roughly 2-3 minutes on two cores. Tiny: a few seconds, for tests and quick runs.
 DEFAULT_COUNTS = {
     "compact": {"train": 160, "val": 20, "test": 20},
     "tiny": {"train": 6, "val": 2, "test": 2},
 }
-DATASET_FILE = "dataset.json"
 THING_NAMES = [c.name for c in CLASSES if c.is_thing]
 
 
@@ -84,10 +83,6 @@ def room_seed(first: int, attempt: int) -> int:
     if attempt == 0:
         return int(first)
     return int(np.random.SeedSequence([int(first), int(attempt)]).generate_state(1)[0])
-
-
-def scan_name(split: str, index: int) -> str:
-    return f"{split}_{index:04d}"
 
 
 def parse_counts(counts, preset: str = "compact") -> dict:
