@@ -8,8 +8,9 @@ import trimesh
 
 from priors3d.data.scan import Scan, load_scan, save_scan
 from priors3d.eval.surface import point_to_mesh_distance
+from priors3d.geometry import frame_point_clouds
 from priors3d.representations import marching_cubes, mesh_to_occupancy
-from priors3d.synth.build import PRESETS, ScanConfig, build_scan, frame_point_clouds, sample_scan_room, scan_grid
+from priors3d.synth.build import PRESETS, ScanConfig, build_scan, sample_scan_room, scan_grid
 from priors3d.synth.rooms import build_room, sample_room
 
 TINY = PRESETS["tiny"]
@@ -155,3 +156,9 @@ def test_frame_point_clouds_downsample():
     pts, off = frame_point_clouds(depth, K, poses, stride=2, cell=10.0)  # one cell holds every point
     assert off.tolist() == [0, 1, 1, 2] and pts.dtype == np.float32
     np.testing.assert_allclose(pts[1], [5.0, 5.0, 2.0], atol=1e-6)  # the mean of frame 2
+    for bad, match in [(dict(stride=0), "stride"), (dict(stride=True), "stride"), (dict(cell=0.0), "cell"),
+                       (dict(cell=float("nan")), "cell"), (dict(poses=poses[:2]), "poses"),
+                       (dict(depth=depth[0]), "depth")]:
+        args = dict(depth=depth, K=K, poses=poses, stride=2, cell=10.0) | bad
+        with pytest.raises(ValueError, match=match):
+            frame_point_clouds(**args)

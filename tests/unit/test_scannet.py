@@ -366,11 +366,17 @@ def test_bad_label_map_and_lengths(tmp_path):
 # ----------------------------------------------------------------------------------------------------
 
 SCENE = "scene0999_00"
-CHAIR_BOX = np.array([0.8, 1.2, 0.0, 1.3, 1.7, 0.8])
+# the chair's faces lie off the voxel grid (the grid's faces are multiples of 0.1 m), the table's on it
+CHAIR_BOX = np.array([0.83, 1.23, 0.0, 1.36, 1.74, 0.83])
 TABLE_BOX = np.array([1.8, 1.1, 0.0, 2.7, 1.8, 0.7])
 FAKE_VOXEL = 0.1
 INVALID_FRAME = 2  # its pose is -inf (lost tracking)
 FAKE_FRAMES = 6
+LABELS = ("id\traw_category\tcategory\tcount\tnyu40id\tnyu40class\n"
+          "1\tchair\tchair\t10\t5\tchair\n2\ttable\ttable\t10\t7\ttable\n3\tfloor\tfloor\t10\t2\tfloor\n")
+INFO = "colorHeight = 72\ncolorWidth = 96\nsceneType = Office\n"  # no axisAlignment, as in scans_test
+# the rotated scene stores everything in ALIGNMENT^-1 of the true room, and names ALIGNMENT in <scene>.txt
+ALIGNMENT = _rotz(np.radians(30.0), [1.4, -0.6, 0.0])
 
 
 def _box_mesh(b, subdivisions=4):
@@ -396,32 +402,42 @@ def _floor_mesh(size=3.0, step=0.1):
     return trimesh.Trimesh(verts, faces, process=False)
 
 
+def _write_scene(scene_dir, room, transform=None, annotated=True, info=INFO):
+    """Write a scene folder of ``room`` (from :func:`_fake_room`), everything moved by ``transform``
+    (4x4, as a scene that is not axis-aligned stores it); without annotation files when not ``annotated``."""
+    scene_dir.mkdir(parents=True)
+    T = np.eye(4) if transform is None else transform
+    mesh = room["mesh"].copy()
+    mesh.apply_transform(T)
+    mesh.export(scene_dir / f"{SCENE}_vh_clean_2.ply", file_type="ply")
+    poses = np.einsum("ij,njk->nik", T, room["poses"])  # -inf stays non-finite
+    poses[INVALID_FRAME] = -np.inf
+    write_sens(scene_dir / f"{SCENE}.sens", room["color"], room["depth"], poses, room["Kc"], room["Kd"])
+    if info is not None:
+        (scene_dir / f"{SCENE}.txt").write_text(info)
+    if annotated:
+        (scene_dir / f"{SCENE}_vh_clean_2.0.010000.segs.json").write_text(
+            json.dumps({"sceneId": SCENE, "segIndices": room["seg"].tolist()}))
+        groups = [{"objectId": 0, "label": "table", "segments": [37]},
+                  {"objectId": 1, "label": "floor", "segments": [11]},
+                  {"objectId": 2, "label": "chair", "segments": [205]}]
+        (scene_dir / f"{SCENE}.aggregation.json").write_text(json.dumps({"sceneId": SCENE, "segGroups": groups}))
+    return scene_dir
+
+
 @pytest.fixture(scope="module")
-def fake_scene(tmp_path_factory):
+def fake_room():
     import trimesh
     from priors3d.geometry import look_at
     from priors3d.synth.scanner import MeshScene, kinect_intrinsics
 
-    root = tmp_path_factory.mktemp("scannet")
-    scene_dir = root / SCENE
-    scene_dir.mkdir()
     parts = [_floor_mesh(), _box_mesh(CHAIR_BOX), _box_mesh(TABLE_BOX)]
     mesh = trimesh.util.concatenate(parts)
     counts = [len(p.vertices) for p in parts]
     rgb = np.concatenate([np.tile(c, (n, 1)) for c, n in zip([[120, 120, 120, 255], [200, 40, 40, 255],
                                                                [40, 40, 200, 255]], counts)]).astype(np.uint8)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgb)
-    mesh.export(scene_dir / f"{SCENE}_vh_clean_2.ply", file_type="ply")
     seg = np.concatenate([np.full(n, s) for s, n in zip([11, 205, 37], counts)])
-    (scene_dir / f"{SCENE}_vh_clean_2.0.010000.segs.json").write_text(
-        json.dumps({"sceneId": SCENE, "segIndices": seg.tolist()}))
-    groups = [{"objectId": 0, "label": "table", "segments": [37]},
-              {"objectId": 1, "label": "floor", "segments": [11]},
-              {"objectId": 2, "label": "chair", "segments": [205]}]
-    (scene_dir / f"{SCENE}.aggregation.json").write_text(json.dumps({"sceneId": SCENE, "segGroups": groups}))
-    (root / "scannetv2-labels.combined.tsv").write_text(  # in the parent folder, as in the release
-        "id\traw_category\tcategory\tcount\tnyu40id\tnyu40class\n"
-        "1\tchair\tchair\t10\t5\tchair\n2\ttable\ttable\t10\t7\ttable\n3\tfloor\tfloor\t10\t2\tfloor\n")
     # frames: depth 64 x 48 (the Kinect focal length), colour 96 x 72 with another principal point
     wd, hd, wc, hc = 64, 48, 96, 72
     Kd = kinect_intrinsics(wd, hd)
@@ -430,17 +446,25 @@ def fake_scene(tmp_path_factory):
     target = np.array([1.75, 1.45, 0.35])
     poses, depth, color = [], [], []
     scene = MeshScene(mesh)
-    for i, a in enumerate(np.linspace(-2.0, 2.0, FAKE_FRAMES)):  # an arc in front of the boxes
+    for a in np.linspace(-2.0, 2.0, FAKE_FRAMES):  # an arc in front of the boxes
         eye = target + np.array([2.2 * np.sin(a) * 0.6, -2.2 * np.cos(a * 0.5), 1.2])
         T = look_at(eye, target)
         poses.append(T)
         depth.append(scene.render(Kd, T, wd, hd)["depth"])
         color.append(scene.render(Kc, T, wc, hc)["color"])
-    poses = np.stack(poses)
-    poses[INVALID_FRAME] = -np.inf
     raw_depth = np.rint(np.stack(depth) * 1000).astype(np.uint16)  # millimetres, as ScanNet
-    write_sens(scene_dir / f"{SCENE}.sens", np.stack(color), raw_depth, poses, Kc, Kd)
-    return dict(dir=scene_dir, root=root, Kd=Kd, poses=poses)
+    return dict(mesh=mesh, seg=seg, poses=np.stack(poses), depth=raw_depth, color=np.stack(color), Kc=Kc, Kd=Kd)
+
+
+@pytest.fixture(scope="module")
+def fake_scene(tmp_path_factory, fake_room):
+    # ScanNet's download layout: <root>/scans/<scene>/..., the label map in <root>
+    root = tmp_path_factory.mktemp("scannet")
+    scene_dir = _write_scene(root / "scans" / SCENE, fake_room)
+    (root / "scannetv2-labels.combined.tsv").write_text(LABELS)
+    poses = fake_room["poses"].copy()
+    poses[INVALID_FRAME] = -np.inf
+    return dict(dir=scene_dir, root=root, Kd=fake_room["Kd"], poses=poses)
 
 
 @pytest.fixture(scope="module")
@@ -453,19 +477,22 @@ def fake_scan(fake_scene):
 def test_scan_from_scannet_instances_and_boxes(fake_scan):
     scan = fake_scan.validate()
     assert scan.name == SCENE and scan.meta["source"] == "scannet" and scan.meta["scene"] == SCENE
+    assert scan.meta["annotated"] is True and scan.meta["files"]["info"] == f"{SCENE}.txt"
     # instances renumbered 1..M in objectId order (table is object 0, chair object 2; the floor has none)
     assert scan.instance_classes.tolist() == [_id("table"), _id("chair")]
     assert scan.meta["source_object_ids"] == [0, 2] and scan.meta["source_labels"] == ["table", "chair"]
     assert set(np.unique(scan.instance).tolist()) == {0, 1, 2}
     vs = scan.grid.voxel_size
     for i, true_box in enumerate([TABLE_BOX, CHAIR_BOX]):
-        np.testing.assert_allclose(scan.boxes[i], true_box, atol=vs)
+        np.testing.assert_allclose(scan.boxes[i], true_box, atol=1e-6)  # the vertices' bounds
         visible, complete = scan.visible_mask(i), scan.complete_mask(i)
         np.testing.assert_array_equal(visible, complete)  # no complete geometry: completeness 1
-        np.testing.assert_array_equal(complete, scan.instance == i + 1)
+        # the masks: the instance's voxels that touch its box (all of them where the box is on the grid)
+        assert (complete <= (scan.instance == i + 1)).all()
         centres = scan.grid.index_centers(np.argwhere(complete))
         assert len(centres) > 10
         assert (centres >= scan.boxes[i, :3] - vs).all() and (centres <= scan.boxes[i, 3:] + vs).all()
+    np.testing.assert_array_equal(scan.complete_mask(0), scan.instance == 1)  # the table, on the grid
     np.testing.assert_allclose(scan.completeness, 1.0)
     assert "1 by definition" in scan.meta["completeness"]
 
@@ -484,10 +511,109 @@ def test_scan_from_scannet_surface_labels(fake_scan):
     if floor_far.any():
         assert (scan.semantic[floor_far] == _id("floor")).all()
     assert (scan.instance[scan.semantic == _id("floor")] == 0).all()
-    # the box faces lie exactly on voxel faces here (x = 0.8 with the origin at -0.2): every chair or
-    # table voxel must still get its instance (float32 rounding of the box must not cut it off)
+    # the table's faces lie exactly on voxel faces (x = 1.8 with the origin at -0.2): every table voxel
+    # must still get its instance (float32 rounding of the box must not cut it off)
+    table = scan.semantic == _id("table")
+    assert table.sum() > 20 and (scan.instance[table] == 1).all()
+
+
+def test_scan_from_scannet_off_grid_voxels_keep_their_instance(fake_scan):
+    # bug: surface voxels whose centres lie 0.5-1 voxel past a face of an off-grid box kept the class
+    # but got instance 0, because only the voxels touching the box were given the instance
+    scan = fake_scan
+    chair = scan.semantic == _id("chair")
+    centres = scan.grid.centers()[chair]
+    past = np.maximum(CHAIR_BOX[:3] - centres, centres - CHAIR_BOX[3:]).max(-1)  # metres beyond the box
+    assert (past > 0.5 * FAKE_VOXEL).sum() > 5  # the case is there: voxels that do not touch the box
+    assert (scan.instance[chair] == 2).all()  # every chair voxel carries the chair's instance
     thing = np.isin(scan.semantic, [_id("chair"), _id("table")])
-    assert thing.sum() > 20 and (scan.instance[thing] > 0).all()
+    lut = np.concatenate([[0], scan.instance_classes])
+    assert (scan.instance[thing] > 0).all() and (lut[scan.instance[thing]] == scan.semantic[thing]).all()
+
+
+def test_label_map_is_found_in_the_download_root(fake_scene, tmp_path):
+    import shutil
+
+    from priors3d.data.scannet import scannet_scene_files
+
+    # <root>/scans/<scene>: the label map sits two levels up
+    assert scannet_scene_files(fake_scene["dir"]).label_map == fake_scene["root"] / "scannetv2-labels.combined.tsv"
+    # nowhere above the scene: the error names every folder searched and the argument to pass
+    scene_dir = tmp_path / "a" / "b" / SCENE
+    shutil.copytree(fake_scene["dir"], scene_dir)
+    with pytest.raises(ValueError, match="label_map_path") as e:
+        scannet_scene_files(scene_dir)
+    for folder in [scene_dir, *scene_dir.parents]:
+        assert f"{folder}," in str(e.value) or f"{folder}." in str(e.value)
+    (tmp_path / "scannetv2-labels.combined.tsv").write_text(LABELS)  # three levels up
+    assert scannet_scene_files(scene_dir).label_map == tmp_path / "scannetv2-labels.combined.tsv"
+
+
+def test_scene_without_annotations_loads_unlabelled(fake_room, fake_scan, tmp_path):
+    from priors3d.data.scan import load_scan, save_scan
+    from priors3d.data.scannet import scan_from_scannet, scannet_scene_files
+
+    # a test scene: .sens, <scene>.txt and mesh only, and no label map anywhere above it
+    scene_dir = _write_scene(tmp_path / "scans_test" / SCENE, fake_room, annotated=False)
+    files = scannet_scene_files(scene_dir)
+    assert not files.annotated and files.segments is files.aggregation is files.label_map is None
+    scan = scan_from_scannet(scene_dir, voxel_size=FAKE_VOXEL, frame_skip=1)
+    assert scan.meta["annotated"] is False and scan.meta["files"]["aggregation"] is None
+    assert scan.num_instances == 0 and scan.boxes.shape == (0, 6)
+    assert not scan.semantic.any() and not scan.instance.any()
+    # the reconstruction and the frames are those of the annotated scene
+    assert scan.grid == fake_scan.grid
+    np.testing.assert_array_equal(scan.tsdf, fake_scan.tsdf)
+    np.testing.assert_array_equal(scan.weight, fake_scan.weight)
+    np.testing.assert_array_equal(scan.depth, fake_scan.depth)
+    np.testing.assert_array_equal(scan.points, fake_scan.points)
+    assert load_scan(save_scan(scan, tmp_path / "s.npz")).equals(scan)
+    with pytest.raises(ScanNetFormatError, match="label map"):  # a given label map must still exist
+        scannet_scene_files(scene_dir, label_map_path=tmp_path / "none.tsv")
+
+
+def test_axis_alignment_gives_the_boxes_of_the_aligned_room(fake_room, fake_scan, tmp_path):
+    from priors3d.data.scannet import scan_from_scannet
+
+    # the room as a scan that is not axis-aligned stores it, with axisAlignment undoing the rotation
+    info = INFO + "axisAlignment = " + " ".join(f"{v:.9f}" for v in ALIGNMENT.ravel()) + "\n"
+    scene_dir = _write_scene(tmp_path / "scans" / SCENE, fake_room, transform=np.linalg.inv(ALIGNMENT), info=info)
+    (tmp_path / "scannetv2-labels.combined.tsv").write_text(LABELS)
+    aligned = scan_from_scannet(scene_dir, voxel_size=FAKE_VOXEL, frame_skip=1)
+    assert aligned.instance_classes.tolist() == fake_scan.instance_classes.tolist()
+    np.testing.assert_allclose(aligned.boxes, fake_scan.boxes, atol=1e-5)
+    np.testing.assert_allclose(aligned.meta["axis_alignment"], ALIGNMENT, atol=1e-8)
+    assert "axisAlignment" in aligned.meta["world_frame"] and aligned.meta["settings"]["axis_align"] is True
+    # the poses are aligned too, so that the fused surface lies where the aligned mesh does
+    np.testing.assert_allclose(aligned.poses, fake_scan.poses, atol=1e-5)
+    for i in range(2):
+        assert abs(int((aligned.instance == i + 1).sum()) - int((fake_scan.instance == i + 1).sum())) <= 3
+    # as stored, the rotated boxes are loose
+    stored = scan_from_scannet(scene_dir, voxel_size=FAKE_VOXEL, frame_skip=1, axis_align=False)
+    assert stored.meta["axis_alignment"] is None and stored.meta["settings"]["axis_align"] is False
+    sizes = lambda b: np.prod(b[:, 3:] - b[:, :3], axis=1)  # noqa: E731
+    assert (sizes(stored.boxes) > 1.3 * sizes(fake_scan.boxes)).all()
+    with pytest.raises(ValueError, match="axis_align"):
+        scan_from_scannet(scene_dir, axis_align="yes")
+
+
+def test_scene_info_and_axis_alignment_files(tmp_path):
+    from priors3d.data.scannet import read_axis_alignment, read_scene_info
+
+    p = _write(tmp_path, "s.txt", "axisAlignment = " + " ".join(map(str, ALIGNMENT.ravel())) + "\n\nsceneType = Lab\n")
+    assert read_scene_info(p)["sceneType"] == "Lab"
+    np.testing.assert_allclose(read_axis_alignment(p), ALIGNMENT)
+    assert read_axis_alignment(_write(tmp_path, "n.txt", "sceneType = Lab\n")) is None
+    for name, text, match in [("a.txt", "axisAlignment = 1 0 0\n", "16 finite"),
+                              ("b.txt", "axisAlignment = " + " ".join(["2"] * 16) + "\n", "rigid"),
+                              ("c.txt", "axisAlignment = 1 x\n", "16 numbers"),
+                              ("d.txt", "sceneType\n", "key = value"),
+                              ("e.txt", "a = 1\na = 2\n", "twice")]:
+        with pytest.raises(ScanNetFormatError, match=match) as e:
+            read_axis_alignment(_write(tmp_path, name, text))
+        assert str(tmp_path / name) in str(e.value)
+    with pytest.raises(FileNotFoundError):
+        read_scene_info(tmp_path / "none.txt")
 
 
 def test_scan_from_scannet_v2_aggregation_name_and_round_trip(fake_scene, fake_scan, tmp_path):

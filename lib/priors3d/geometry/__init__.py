@@ -1,4 +1,5 @@
-"""Geometry: pinhole cameras (:mod:`.camera`), voxel grids (:mod:`.grid`) and 3D boxes (:mod:`.boxes`)."""
+"""Geometry: pinhole cameras (:mod:`.camera`), voxel grids (:mod:`.grid`), 3D boxes (:mod:`.boxes`) and
+per-frame point clouds (:mod:`.clouds`)."""
 
 from .boxes import (
     DELTA_LOG_SIZE_CLAMP,
@@ -26,6 +27,7 @@ from .camera import (
     transform_points,
     unproject_depth,
 )
+from .clouds import frame_point_clouds
 from .grid import VoxelGrid
 
 __all__ = [
@@ -40,6 +42,7 @@ __all__ = [
     "decode_boxes",
     "encode_boxes",
     "nms_3d",
+    "frame_point_clouds",
     "VoxelGrid",
     "check_depth",
     "check_intrinsics",

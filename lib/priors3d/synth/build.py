@@ -40,8 +40,8 @@ room (Section 4.5.1 of the dissertation describes the data the models consume):
 5. **Frames and point clouds.** The scan keeps every frame's (noisy) depth, colour and pose and the
    intrinsics. For Contrastive Scene Contexts every ``point_frame_stride``-th frame (0, k, 2k, ...) is
    back-projected to world coordinates and voxel-downsampled at ``point_voxel_size`` (the mean of the
-   points in each occupied cell, cells in sorted order); the other frames own no points (empty ranges
-   of ``point_offsets``).
+   points in each occupied cell, cells in sorted order; :func:`~priors3d.geometry.frame_point_clouds`);
+   the other frames own no points (empty ranges of ``point_offsets``).
 
 Everything is seeded: the same ``(spec, config, seed)`` gives identical arrays and, through
 :func:`~priors3d.data.scan.save_scan`, identical bytes. Per-stage wall-clock timings change from run to
@@ -65,12 +65,12 @@ import open3d as o3d
 
 from ..data.scan import Scan
 from ..fusion import TSDFVolume
-from ..geometry import VoxelGrid, unproject_depth
+from ..geometry import VoxelGrid, frame_point_clouds
 from ..representations import mesh_to_occupancy, sample_surface
 from .rooms import ROOM_SIZE_RANGE, SceneSpec, build_room, sample_room
 from .scanner import DepthNoise, kinect_intrinsics, scan_trajectory, scene_from_objects
 
-__all__ = ["ScanConfig", "PRESETS", "scan_grid", "sample_scan_room", "build_scan", "frame_point_clouds"]
+__all__ = ["ScanConfig", "PRESETS", "scan_grid", "sample_scan_room", "build_scan"]
 
 
 @dataclass(frozen=True)
@@ -199,38 +199,6 @@ def sample_scan_room(seed: int, config: ScanConfig, num_objects=(4, 12), classes
     lo, hi = config.room_size_range
     size = tuple(round(float(s), 3) for s in rng.uniform(lo, hi, 2))
     return sample_room(int(seed), num_objects, size=size, classes=classes)
-
-
-def frame_point_clouds(depth: np.ndarray, K: np.ndarray, poses: np.ndarray, stride: int,
-                       cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame world point clouds of every ``stride``-th frame, voxel-downsampled.
-
-    Args:
-        depth: (N, H, W) float32 metres; K: (3, 3); poses: (N, 4, 4) camera-to-world.
-        stride: frames 0, stride, 2 stride, ... get points; the others none.
-        cell: downsampling cell in metres; each occupied cell gives the mean of its points.
-    Returns:
-        points (P, 3) float32 and offsets (N + 1,) int64 (frame n owns ``points[off[n]:off[n+1]]``).
-    """
-    chunks, counts = [], []
-    for n in range(len(depth)):
-        if n % stride:
-            counts.append(0)
-            continue
-        pts = unproject_depth(depth[n], K, poses[n])
-        if len(pts):
-            cells = np.floor(pts / cell).astype(np.int64)
-            cells -= cells.min(0)
-            span = cells.max(0) + 1
-            keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]  # x-major order
-            _, inverse, count = np.unique(keys, return_inverse=True, return_counts=True)
-            inverse = inverse.reshape(-1)
-            pts = np.stack([np.bincount(inverse, pts[:, a], len(count)) for a in range(3)], 1) / count[:, None]
-        chunks.append(pts.astype(np.float32))
-        counts.append(len(pts))
-    points = np.concatenate(chunks, 0) if chunks else np.zeros((0, 3), np.float32)
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return points.astype(np.float32).reshape(-1, 3), offsets
 
 
 def _complete_mask(mesh, grid: VoxelGrid, samples_per_voxel: float, seed: int) -> np.ndarray:
