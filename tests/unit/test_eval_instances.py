@@ -20,6 +20,7 @@ from priors3d.eval import (
     evaluate_folders,
     evaluate_instances,
     ground_truth_ids,
+    match_instances,
     match_predictions,
     read_ground_truth,
     read_predictions,
@@ -72,8 +73,10 @@ def slow_iou_sets(a, b):
     return len(a & b) / len(a | b) if a | b else 0.0
 
 
-def slow_evaluate(preds, gts, class_ids, thresholds, kind="mask", void=None, min_size=1):
-    """Confidence-order greedy matching with Python sets and loops; returns (C, T) AP, num_gt, num_pred."""
+def official_evaluate(preds, gts, class_ids, thresholds, kind="mask", void=None, min_size=1):
+    """The official script's loops with Python sets: GT by GT (rows in order), predictions in file order
+    (rows in order); the first free one above the threshold is taken, each further one gives the GT the
+    higher score and an FP with the lower one. Returns (C, T) AP, num_gt, num_pred."""
     ap = np.zeros((len(class_ids), len(thresholds)))
     num_gt, num_pred = [0] * len(class_ids), [0] * len(class_ids)
     for ci, c in enumerate(class_ids):
@@ -84,10 +87,9 @@ def slow_evaluate(preds, gts, class_ids, thresholds, kind="mask", void=None, min
                 psets = [set(np.flatnonzero(m)) for m in pred.masks]
                 voids = set(np.flatnonzero(void[s])) if void is not None else set()
                 big = (lambda st: len(st) >= min_size) if kind == "mask" else (lambda st: True)
-                valid = [g for g in range(len(gt)) if gt.classes[g] == c and big(gsets[g])]
-                small = [g for g in range(len(gt)) if gt.classes[g] == c and not big(gsets[g])]
+                same = [g for g in range(len(gt)) if gt.classes[g] == c]
+                valid = [g for g in same if big(gsets[g])]
                 cand = [p for p in range(len(pred)) if pred.classes[p] == c and big(psets[p])]
-                cand.sort(key=lambda p: (-pred.scores[p], p))
                 n_gt += len(valid)
                 n_pred += len(cand)
 
@@ -96,50 +98,11 @@ def slow_evaluate(preds, gts, class_ids, thresholds, kind="mask", void=None, min
                         return np_box_iou(pred.boxes[p:p + 1], gt.boxes[g:g + 1])[0, 0]
                     return slow_iou_sets(psets[p], gsets[g])
 
-                taken = set()
-                for p in cand:
-                    best, best_iou = None, th
-                    for g in valid:
-                        if g not in taken and iou(p, g) > best_iou:
-                            best, best_iou = g, iou(p, g)
-                    if best is not None:
-                        taken.add(best)
-                        scores.append(pred.scores[p])
-                        flags.append(True)
-                        continue
-                    if any(iou(p, g) > th for g in valid):
-                        scores.append(pred.scores[p])
-                        flags.append(False)
-                        continue
-                    ignored = 0 if kind == "box" else len(psets[p] & voids) + sum(len(psets[p] & gsets[g]) for g in small)
-                    if kind == "box" or ignored / len(psets[p]) <= th:
-                        scores.append(pred.scores[p])
-                        flags.append(False)
-            ap[ci, ti] = slow_average_precision(scores, flags, n_gt)
-            num_gt[ci], num_pred[ci] = n_gt, n_pred
-    return ap, num_gt, num_pred
-
-
-def gt_order_evaluate(preds, gts, class_ids, thresholds, void=None, min_size=1):
-    """The official script's order: GT by GT, predictions in file order, the first one above the
-    threshold matches, later ones give the GT the higher score and an FP with the lower one."""
-    ap = np.zeros((len(class_ids), len(thresholds)))
-    for ci, c in enumerate(class_ids):
-        for ti, th in enumerate(thresholds):
-            scores, flags, n_gt = [], [], 0
-            for s, (pred, gt) in enumerate(zip(preds, gts)):
-                gsets = [set(np.flatnonzero(m)) for m in gt.masks]
-                psets = [set(np.flatnonzero(m)) for m in pred.masks]
-                voids = set(np.flatnonzero(void[s])) if void is not None else set()
-                same = [g for g in range(len(gt)) if gt.classes[g] == c]
-                valid = [g for g in same if len(gsets[g]) >= min_size]
-                cand = [p for p in range(len(pred)) if pred.classes[p] == c and len(psets[p]) >= min_size]
-                n_gt += len(valid)
                 used = set()
                 for g in valid:
                     kept = None
                     for p in cand:
-                        if p in used or slow_iou_sets(psets[p], gsets[g]) <= th:
+                        if p in used or iou(p, g) <= th:
                             continue
                         if kept is None:
                             kept = pred.scores[p]
@@ -152,24 +115,33 @@ def gt_order_evaluate(preds, gts, class_ids, thresholds, void=None, min_size=1):
                         scores.append(kept)
                         flags.append(True)
                 for p in cand:
-                    if any(slow_iou_sets(psets[p], gsets[g]) > th for g in same):
+                    if any(iou(p, g) > th for g in same):
                         continue
-                    ignored = len(psets[p] & voids) + sum(len(psets[p] & gsets[g]) for g in same if g not in valid)
-                    if ignored / len(psets[p]) <= th:
+                    ignored = 0 if kind == "box" else (
+                        len(psets[p] & voids) + sum(len(psets[p] & gsets[g]) for g in same if g not in valid))
+                    if ignored / (len(psets[p]) or 1) <= th:
                         scores.append(pred.scores[p])
                         flags.append(False)
             ap[ci, ti] = slow_average_precision(scores, flags, n_gt)
-    return ap
+            num_gt[ci], num_pred[ci] = n_gt, n_pred
+    return ap, num_gt, num_pred
 
 
-def random_scan(rng, v=48, num_gt=5, num_pred=7, classes=(3, 4, 5), boxes=False):
-    """Disjoint GT from a random label vector; predictions perturb GT masks or are random blobs."""
+def random_scan(rng, v=48, num_gt=5, num_pred=7, classes=(3, 4, 5), boxes=False, merge=0.0):
+    """Disjoint GT from a random label vector; predictions perturb GT masks or are random blobs; with
+    probability ``merge`` a prediction covers parts of two GT instances (where GT order matters)."""
     label = rng.integers(0, num_gt + 1, size=v)
     gt_masks = label[None, :] == np.arange(1, num_gt + 1)[:, None]
     gt_classes = rng.choice(classes, size=num_gt)
     pm, pc = [], []
     for _ in range(num_pred):
-        if rng.random() < 0.7:
+        if merge and rng.random() < merge:
+            a = rng.integers(num_gt)
+            others = [g for g in range(num_gt) if g != a and gt_classes[g] == gt_classes[a]] or [(a + 1) % num_gt]
+            b = rng.choice(others)
+            m = (gt_masks[a] & (rng.random(v) < rng.uniform(0.3, 1))) | (gt_masks[b] & (rng.random(v) < rng.uniform(0.3, 1)))
+            c = gt_classes[a]
+        elif rng.random() < 0.7:
             g = rng.integers(num_gt)
             m = gt_masks[g] ^ (rng.random(v) < rng.uniform(0, 0.15))
             c = gt_classes[g] if rng.random() < 0.85 else rng.choice(classes)
@@ -328,42 +300,78 @@ def test_box_kind_uses_boxes_and_mask_kind_uses_masks():
         evaluate_instances([pred], [gt], [3], kind="points")
 
 
-def test_confidence_order_and_the_official_gt_order_can_differ_at_025():
-    # GT A (listed first) and GT B. The 0.9 prediction exceeds 0.25 with both (0.3 with A, 0.6 with B);
-    # the 0.8 prediction exceeds it only with B.
-    gt = Instances([3, 3], masks_of(20, range(0, 10), range(10, 15)))
-    pred = Instances([3, 3], masks_of(20, [0, 1, 2, 3, 4, 10, 11, 12, 13, 14], [12, 13, 14]), scores=[0.9, 0.8])
-    ours = evaluate_instances([pred], [gt], [3], iou_thresholds=(0.25,)).ap[0, 0]
-    official = gt_order_evaluate([pred], [gt], [3], (0.25,))[0, 0]
-    # ours: 0.9 takes B (best IoU), 0.8 is a duplicate on B -> TP, FP: (1/2, 1/2), (1, 1/2), (1, 0)
-    # -> 1/2 * (1/2 - 1/2)/2 + 1 * (1/2 - 0)/2 + 1 * (1/2 - 0)/2 = 1/2
-    assert ours == pytest.approx(1 / 2)
-    # official: A takes the 0.9 prediction (first above 0.25), B the 0.8 one -> two TPs
-    assert official == pytest.approx(1.0)
+def test_official_gt_order_at_025_one_prediction_over_two_instances():
+    # 8 points, GT A = 0..3 and B = 4..7 of one class. p1 (0.9) covers 0,1,2 and all of B: IoU 3/8 with A,
+    # 4/7 with B; p2 (0.5) is B. The script walks the GT: A takes p1 (its first candidate above 0.25),
+    # B takes p2 (p1 is taken): two TPs, AP@0.25 = 1. (Confidence order would give p1 to B, its best
+    # match, book p2 as a duplicate and miss A: AP 0.5.)
+    gt = Instances([3, 3], masks_of(8, range(0, 4), range(4, 8)),
+                   boxes=[[0, 0, 0, 1, 1, 1], [1, 0, 0, 2, 1, 1]])
+    # the boxes repeat the case: p1 has IoU 0.6 / 2.0 = 0.3 with A and 1 / 1.6 with B, p2 is B
+    pred = Instances([3, 3], masks_of(8, [0, 1, 2, 4, 5, 6, 7], range(4, 8)),
+                     boxes=[[0.4, 0, 0, 2, 1, 1], [1, 0, 0, 2, 1, 1]], scores=[0.9, 0.5])
+    for kind in ("mask", "box"):
+        table = evaluate_instances([pred], [gt], [3], iou_thresholds=(0.25, 0.5), kind=kind)
+        # at 0.5 only B is matched (p1 with B, then p2 a duplicate FP): TP 0.9, FP 0.5, A missed -> 1/2
+        np.testing.assert_allclose(table.ap, [[1.0, 0.5]], err_msg=kind)
+        np.testing.assert_allclose(table.ap, official_evaluate([pred], [gt], [3], (0.25, 0.5), kind)[0])
+    iou = np.array([[3 / 8, 4 / 7], [0.0, 1.0]])
+    m = match_instances(iou, [0.9, 0.5], np.zeros(2), 0.25)
+    assert m.taken_by.tolist() == [0, 1] and m.num_missed == 0 and m.is_tp.tolist() == [True, True]
+    assert match_predictions(iou, np.zeros(2), 0.25).tolist() == [1, 1]
 
 
-def test_randomized_against_slow_reference():
+def test_first_candidate_is_taken_and_the_gt_keeps_the_best_score():
+    # GT A = 0..3, B = 4..7. p_all (0.9) covers both (IoU 1/2 each), p_a (0.5) is A.
+    gt = Instances([3, 3], masks_of(8, range(0, 4), range(4, 8)))
+    p_all, p_a = list(range(8)), list(range(4))
+    listed_first = Instances([3, 3], masks_of(8, p_all, p_a), scores=[0.9, 0.5])
+    a_first = Instances([3, 3], masks_of(8, p_a, p_all), scores=[0.5, 0.9])
+    # p_all listed first: A takes it, scored 0.9, p_a is a duplicate FP (0.5); B finds p_all taken and is
+    # missed: entries TP 0.9, FP 0.5, one miss -> (1/2, 1/2), (1, 1/2), (1, 0) -> 1/2
+    # p_a listed first: A takes p_a but is scored 0.9 (its best candidate), p_all is booked as a
+    # duplicate FP (0.5 = min) yet stays free, and B takes it: TP 0.9, FP 0.5, TP 0.9 -> 1
+    for pred, expected in ((listed_first, 0.5), (a_first, 1.0)):
+        table = evaluate_instances([pred], [gt], [3], iou_thresholds=(0.25,))
+        assert table.ap[0, 0] == pytest.approx(expected)
+        assert table.ap[0, 0] == pytest.approx(official_evaluate([pred], [gt], [3], (0.25,))[0][0, 0])
+    m = match_instances(np.array([[1.0, 0.0], [0.5, 0.5]]), [0.5, 0.9], np.zeros(2), 0.25)
+    assert m.taken_by.tolist() == [0, 1] and m.num_missed == 0
+    assert sorted(zip(m.scores.tolist(), m.is_tp.tolist())) == [(0.5, False), (0.9, True), (0.9, True)]
+
+
+def test_match_instances_validates_its_inputs():
+    with pytest.raises(ValueError, match="ignore_fraction"):
+        match_instances(np.zeros((2, 1)), [0.1, 0.2], np.zeros(3), 0.5)
+    with pytest.raises(ValueError, match="scores must be"):
+        match_instances(np.zeros((2, 1)), [0.1], np.zeros(2), 0.5)
+    with pytest.raises(ValueError, match="threshold=1.0"):
+        match_predictions(np.zeros((2, 1)), np.zeros(2), 1.0)
+    empty = match_instances(np.zeros((0, 3)), [], np.zeros(0), 0.5)
+    assert empty.num_missed == 3 and empty.scores.size == 0
+
+
+@pytest.mark.parametrize("merge", [0.0, 0.4])
+def test_randomized_against_the_official_loops(merge):
     rng = np.random.default_rng(2)
+    two_gt_candidates = 0  # predictions above 0.25 with two same-class GT instances (order matters)
     for trial in range(6):
-        scans = [random_scan(rng, boxes=True) for _ in range(3)]
+        scans = [random_scan(rng, boxes=True, merge=merge) for _ in range(3)]
         preds, gts, voids = zip(*scans)
         thresholds = (0.25, 0.5, 0.75)
         for kind, void, min_size in (("mask", list(voids), 3), ("mask", None, 1), ("box", None, 1)):
             table = evaluate_instances(list(preds), list(gts), [3, 4, 5], thresholds, kind=kind, void=void,
                                        min_region_size=min_size)
-            ap, n_gt, n_pred = slow_evaluate(preds, gts, [3, 4, 5], thresholds, kind, void, min_size)
+            ap, n_gt, n_pred = official_evaluate(preds, gts, [3, 4, 5], thresholds, kind, void, min_size)
             np.testing.assert_allclose(table.ap, ap, atol=1e-12, err_msg=f"trial {trial} {kind}")
             assert table.num_gt.tolist() == n_gt and table.num_pred.tolist() == n_pred
-
-
-def test_same_ap_as_the_official_gt_order_at_high_thresholds_with_disjoint_gt():
-    rng = np.random.default_rng(3)
-    for _ in range(8):
-        scans = [random_scan(rng, num_pred=9) for _ in range(3)]
-        preds, gts, voids = map(list, zip(*scans))
-        thresholds = (0.5, 0.6, 0.8)
-        table = evaluate_instances(preds, gts, [3, 4, 5], thresholds, void=voids, min_region_size=2)
-        np.testing.assert_allclose(table.ap, gt_order_evaluate(preds, gts, [3, 4, 5], thresholds, voids, 2), atol=1e-12)
+        for pred, gt, _ in scans:
+            for p in range(len(pred)):
+                same = [g for g in range(len(gt)) if gt.classes[g] == pred.classes[p]]
+                ious = [slow_iou_sets(set(np.flatnonzero(pred.masks[p])), set(np.flatnonzero(gt.masks[g])))
+                        for g in same]
+                two_gt_candidates += sum(i > 0.25 for i in ious) >= 2
+    assert merge == 0.0 or two_gt_candidates > 0
 
 
 # ---------------------------------------------------------------- containers and validation

@@ -1,6 +1,7 @@
 """Training data preparation: CSC frame pairs (Section 5.6), frame coverage and chunks (Section 4.5.1)."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from priors3d.data.prepare import (
     coverage_matrix,
     frame_coverage,
     frame_pairs,
+    frame_point_spacing,
     make_chunk,
     overlap_ratios,
     pair_threshold,
@@ -103,23 +105,67 @@ def test_pair_threshold_scales_with_spacing():
             pair_threshold(bad)
 
 
-def test_scan_frame_pairs_uses_the_frame_clouds():
-    a, b, _ = forty_twenty()
-    clouds = [a, b, a + 100.0]
+def cloud_scan(clouds, voxel_size=0.02, meta=None):
+    """A minimal Scan whose frames carry ``clouds`` (grid of ``voxel_size``)."""
     n = len(clouds)
-    scan = Scan("pairs", VoxelGrid((0, 0, 0), 0.02, (2, 2, 2)), np.zeros((2, 2, 2), np.float32),
+    return Scan("pairs", VoxelGrid((0, 0, 0), voxel_size, (2, 2, 2)), np.zeros((2, 2, 2), np.float32),
                 np.zeros((2, 2, 2), np.float32), np.zeros((2, 2, 2), np.uint8), np.zeros((2, 2, 2), np.int16),
                 depth=np.zeros((n, 2, 2), np.float32), color=np.zeros((n, 2, 2, 3), np.uint8),
                 poses=np.tile(np.eye(4), (n, 1, 1)), intrinsics=intrinsics(2.0, 2.0, 0.5, 0.5),
                 points=np.concatenate(clouds).astype(np.float32),
-                point_offsets=np.cumsum([0] + [len(c) for c in clouds]).astype(np.int64))
-    (pair,) = scan_frame_pairs(scan)  # default threshold: pair_threshold(0.02) = 2.5 cm
+                point_offsets=np.cumsum([0] + [len(c) for c in clouds]).astype(np.int64), meta=meta or {})
+
+
+def test_scan_frame_pairs_uses_the_frame_clouds():
+    a, b, _ = forty_twenty()
+    clouds = [a, b, a + 100.0]
+    # the frame clouds are spaced 2 cm, the grid is coarser: the default threshold is 1.25 x 2 cm
+    scan = cloud_scan(clouds, voxel_size=0.1, meta={"config": {"point_voxel_size": 0.02}})
+    (pair,) = scan_frame_pairs(scan)
     (ref,) = frame_pairs(clouds, 0.025)
     assert (pair.i, pair.j) == (0, 1) and pair.overlap == pytest.approx(ref.overlap)
     np.testing.assert_array_equal(pair.correspondences, ref.correspondences)
     assert scan_frame_pairs(scan, threshold_m=0.001) == []
     with pytest.raises(ValueError, match="point clouds"):
         scan_frame_pairs(Scan("nopts", scan.grid, scan.tsdf, scan.weight, scan.semantic, scan.instance))
+
+
+def test_scan_frame_pairs_threshold_follows_the_point_spacing_not_the_grid():
+    # clouds downsampled at 4 cm inside an 8 cm grid (the "compact" preset): the threshold is
+    # 1.25 x 4 cm = 5 cm. Partners 4.5 cm away match; partners 7 cm away (within 1.25 x the 8 cm grid
+    # voxel, 10 cm) do not.
+    a = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], 1)
+    near, far = a + [0.0, 0.045, 0.0], a + [0.0, 0.07, 0.0]
+    meta = {"config": {"point_voxel_size": 0.04, "voxel_size": 0.08}}
+    assert frame_point_spacing(cloud_scan([a, near], 0.08, meta)) == 0.04
+    (pair,) = scan_frame_pairs(cloud_scan([a, near], 0.08, meta))
+    assert pair.overlap == 1.0 and len(pair.correspondences) == 10
+    assert scan_frame_pairs(cloud_scan([a, far], 0.08, meta)) == []
+    assert len(frame_pairs([a, far], pair_threshold(0.08))) == 1  # what the grid-based default gave
+    # ScanNet scans record it in meta["settings"]
+    scannet = cloud_scan([a, near], 0.08, {"settings": {"point_voxel_size": 0.04}})
+    assert frame_point_spacing(scannet) == 0.04 and len(scan_frame_pairs(scannet)) == 1
+    # no recorded spacing: an error that says what to pass, unless threshold_m is given
+    bare = cloud_scan([a, near], 0.08)
+    with pytest.raises(ValueError, match=r"records no point spacing.*pass threshold_m"):
+        scan_frame_pairs(bare)
+    assert len(scan_frame_pairs(bare, threshold_m=0.05)) == 1
+    with pytest.raises(ValueError, match="point_voxel_size"):
+        frame_point_spacing(cloud_scan([a], 0.08, {"config": {"point_voxel_size": -1}}))
+    with pytest.raises(ValueError, match="scan must be a Scan"):
+        frame_point_spacing("scan")
+
+
+def test_committed_sample_pairs_use_its_point_spacing():
+    from priors3d.data.datasets import load_split
+
+    scan = load_split(Path(__file__).resolve().parents[2] / "data_small" / "scans", "train", limit=1)[0]
+    spacing = scan.meta["config"]["point_voxel_size"]
+    assert frame_point_spacing(scan) == spacing < scan.grid.voxel_size
+    clouds = [scan.frame_points(n) for n in range(scan.num_frames)]
+    expected = frame_pairs(clouds, pair_threshold(spacing), min_overlap=0.0)
+    got = scan_frame_pairs(scan, min_overlap=0.0)
+    assert [(p.i, p.j, p.overlap) for p in got] == [(p.i, p.j, p.overlap) for p in expected]
 
 
 @pytest.mark.parametrize("call, name", [

@@ -8,7 +8,8 @@ kept when enough of their points lie on the same surface, i.e. when at least ``m
 dissertation) of the points of one frame find a point of the other within a small distance (2.5 cm in
 the dissertation). The matched points are the pair's correspondences, the positives of the contrastive
 loss. :func:`overlap_ratios`, :func:`correspondences`, :func:`frame_pairs` and :func:`scan_frame_pairs`
-implement this; :func:`pair_threshold` scales the distance with the point spacing.
+implement this; :func:`pair_threshold` scales the distance with the point spacing of the frame clouds
+(their downsampling cell, :func:`frame_point_spacing`, not the coarser TSDF grid voxel).
 
 **Training chunks (Section 4.5.1).** 3D-SIS and RevealNet train on random crops of fixed physical size
 (4.5 m x 4.5 m in the floor plane, the full height here), keep only the objects with at least 50% of their
@@ -51,6 +52,7 @@ __all__ = [
     "MAX_CHUNK_FRAMES",
     "FramePair",
     "pair_threshold",
+    "frame_point_spacing",
     "overlap_ratios",
     "correspondences",
     "frame_pairs",
@@ -151,8 +153,8 @@ def pair_threshold(voxel_size: float) -> float:
     PointContrast preprocessing uses the same idea: 1.5 x its 5 cm downsampling voxel.)
 
     Args:
-        voxel_size: point spacing in metres (> 0), e.g. the scan's ``grid.voxel_size`` when the frame
-            clouds are quantised at the grid resolution.
+        voxel_size: point spacing in metres (> 0): the cell the frame clouds were downsampled at
+            (:func:`frame_point_spacing` reads it from a scan), not the scan's TSDF grid voxel.
     Returns:
         threshold in metres (float); ``pair_threshold(0.02) == 0.025``.
     """
@@ -255,14 +257,47 @@ def frame_pairs(points_per_frame: Sequence, threshold_m: float, min_overlap: flo
     return pairs
 
 
+#: Where a scan's ``meta`` records the cell its frame clouds were downsampled at: synthetic scans
+#: (``priors3d.synth.build``, ``meta["config"]``) and ScanNet scans (``meta["settings"]``).
+_POINT_SPACING_KEYS = (("config", "point_voxel_size"), ("settings", "point_voxel_size"))
+
+
+def frame_point_spacing(scan: Scan) -> float:
+    """The point spacing of a scan's frame clouds: the downsampling cell (metres) they were made with.
+
+    The per-frame clouds are voxel-downsampled at their own cell (``point_voxel_size``: 4 cm in the
+    "compact" preset, 8 cm in "tiny"), finer than the TSDF grid (8 cm, 12 cm), so the grid's voxel size
+    is not their spacing. The cell is read from ``scan.meta["config"]["point_voxel_size"]`` (synthetic
+    scans) or ``scan.meta["settings"]["point_voxel_size"]`` (ScanNet scans).
+
+    Args:
+        scan: a :class:`Scan`.
+    Returns:
+        spacing in metres (float > 0).
+    Raises:
+        ValueError when the scan records no spacing (or a non-positive one); pass ``threshold_m`` to
+        :func:`scan_frame_pairs` for such scans.
+    """
+    if not isinstance(scan, Scan):
+        raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
+    meta = scan.meta if isinstance(scan.meta, dict) else {}
+    for section, key in _POINT_SPACING_KEYS:
+        block = meta.get(section)
+        if isinstance(block, dict) and block.get(key) is not None:
+            return _positive(f"scan {scan.name!r} meta[{section!r}][{key!r}]", block[key])
+    raise ValueError(f"scan {scan.name!r} records no point spacing of its frame clouds (expected "
+                     "meta['config']['point_voxel_size'] or meta['settings']['point_voxel_size']); pass "
+                     "threshold_m, e.g. pair_threshold(<downsampling cell in metres>)")
+
+
 def scan_frame_pairs(scan: Scan, threshold_m: float | None = None, min_overlap: float = MIN_OVERLAP) -> list[FramePair]:
     """:func:`frame_pairs` on the scan's per-frame point clouds (``scan.frame_points(n)``, Section 5.6).
 
     Args:
         scan: a :class:`Scan` with ``points`` / ``point_offsets``.
-        threshold_m: matching distance in metres; default ``pair_threshold(scan.grid.voxel_size)``, which
-            assumes the frame clouds are quantised at about the grid's voxel size. Pass it explicitly for
-            denser or sparser clouds.
+        threshold_m: matching distance in metres; default ``pair_threshold(frame_point_spacing(scan))``,
+            1.25 x the spacing of the frame clouds (their downsampling cell, recorded in ``scan.meta``;
+            not the TSDF grid's voxel size, which is coarser). Required for scans that record no spacing.
         min_overlap: least overlap in [0, 1] (default 0.3).
     Returns:
         list of :class:`FramePair`; correspondence indices point into ``scan.frame_points(i)`` and
@@ -273,7 +308,7 @@ def scan_frame_pairs(scan: Scan, threshold_m: float | None = None, min_overlap: 
     if scan.points is None:
         raise ValueError(f"scan {scan.name!r} carries no per-frame point clouds (points is None)")
     if threshold_m is None:
-        threshold_m = pair_threshold(scan.grid.voxel_size)
+        threshold_m = pair_threshold(frame_point_spacing(scan))
     return frame_pairs([scan.frame_points(n) for n in range(scan.num_frames)], threshold_m, min_overlap)
 
 

@@ -20,10 +20,12 @@ from .instances import (
     SCANNET_BENCHMARK_CLASS_NAMES,
     SCANNET_MIN_REGION_SIZE,
     APTable,
+    InstanceMatches,
     Instances,
     average_precision,
     default_class_names,
     evaluate_instances,
+    match_instances,
     match_predictions,
 )
 from .semantic import confusion_matrix, mean_iou, pixel_accuracy, semantic_iou
@@ -31,7 +33,8 @@ from .surface import chamfer_distance, mesh_chamfer_distance, point_to_mesh_dist
 
 __all__ = [
     "chamfer_distance", "mesh_chamfer_distance", "point_to_mesh_distance",
-    "Instances", "APTable", "average_precision", "match_predictions", "evaluate_instances", "default_class_names",
+    "Instances", "APTable", "average_precision", "InstanceMatches", "match_instances", "match_predictions",
+    "evaluate_instances", "default_class_names",
     "SCANNET_BENCHMARK_CLASS_IDS", "SCANNET_BENCHMARK_CLASS_NAMES", "SCANNET_MIN_REGION_SIZE",
     "BenchmarkFileError", "write_predictions", "read_predictions", "ground_truth_ids", "write_ground_truth",
     "read_ground_truth", "evaluate_folders",

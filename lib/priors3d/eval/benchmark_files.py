@@ -15,11 +15,17 @@ The label is ``id // 1000``; elements whose label is not an evaluated class are 
 rule (see :mod:`priors3d.eval.instances`).
 
 Every problem with a file raises :class:`BenchmarkFileError` (a ``ValueError``) naming the file, the
-line and what was expected. All writes are atomic (:mod:`priors3d.io`).
+line and what was expected: among them binary (non-text) files, and GT files that hold raw label or
+instance ids instead of ``label_id * 1000 + instance_id``. All writes are atomic (:mod:`priors3d.io`).
+
+Which scenes are evaluated follows the official script: every prediction file in ``pred_dir`` needs
+its GT file, and GT scenes without a prediction file are not evaluated; :func:`evaluate_folders` warns
+with one line naming them (:class:`MissingPredictionsWarning`) and can count their instances as missed.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,6 +36,7 @@ from .instances import APTable, Instances, evaluate_instances
 
 __all__ = [
     "BenchmarkFileError",
+    "MissingPredictionsWarning",
     "MASK_FOLDER",
     "write_predictions",
     "read_predictions",
@@ -49,21 +56,39 @@ class BenchmarkFileError(ValueError):
     """A benchmark file is missing or malformed; the message names the file and line."""
 
 
+class MissingPredictionsWarning(UserWarning):
+    """GT scenes without a prediction file (one line naming them)."""
+
+
 def _check_scene(scene: str) -> str:
     if not isinstance(scene, str) or not scene or scene in (".", "..") or any(c in scene for c in "/\\ \t\n"):
         raise ValueError(f"scene={scene!r} must be a non-empty file name without spaces or path separators")
     return scene
 
 
+def _decode_text(path: Path, data: bytes, expected: str) -> str:
+    """``data`` (the bytes of ``path``) as text; BenchmarkFileError naming the file if it is binary."""
+    nul = data.find(b"\0")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        nul = exc.start if nul < 0 else min(nul, exc.start)
+    if nul >= 0:
+        raise BenchmarkFileError(f"{path}: not a text file (byte {data[nul]:#04x} at offset {nul} is not text); "
+                                 f"expected {expected}") from None
+    return text
+
+
 def _read_ints(path: Path) -> np.ndarray:
     """(N,) int64 from a file with one integer per line."""
     if not path.is_file():
         raise BenchmarkFileError(f"{path}: file not found")
-    raw = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+    data = path.read_bytes()
+    raw = np.frombuffer(data, dtype=np.uint8)
     digits = raw[0::2] - ord("0")
     if raw.size % 2 == 0 and np.all(raw[1::2] == ord("\n")) and np.all(digits <= 9):  # one digit per line
         return digits.astype(np.int64)
-    lines = raw.tobytes().decode("utf-8", errors="replace").splitlines()
+    lines = _decode_text(path, data, "one integer per line").splitlines()
     try:
         return np.array(lines, dtype=np.int64)
     except (ValueError, OverflowError):
@@ -133,17 +158,18 @@ def read_predictions(pred_dir, scene: str, num_elements: int | None = None) -> I
         :class:`Instances` with classes (K,) = the label ids, masks (K, V) bool (mask values != 0),
         scores (K,), boxes None. A prediction file without lines gives K = 0 (V = num_elements or 0).
     Raises:
-        BenchmarkFileError for a missing file, a line without exactly three fields, a non-numeric or
-        negative label, a non-numeric or non-finite confidence, a mask path that is absolute, holds
-        ``..``, leaves ``pred_dir`` or repeats, a mask value that is not an integer, or a mask whose
-        length differs from ``num_elements`` (or from the other masks).
+        BenchmarkFileError for a missing or binary (non-text) file, a line without exactly three fields,
+        a non-numeric or negative label, a non-numeric or non-finite confidence, a mask path that is
+        absolute, holds ``..``, leaves ``pred_dir`` or repeats, a binary mask file, a mask value that is
+        not an integer, or a mask whose length differs from ``num_elements`` (or from the other masks).
     """
     pred_dir = Path(pred_dir)
     listing = pred_dir / f"{_check_scene(scene)}.txt"
     if not listing.is_file():
         raise BenchmarkFileError(f"{listing}: prediction file not found")
     classes, scores, masks, seen = [], [], [], {}
-    for lineno, text in enumerate(listing.read_text(encoding="utf-8").splitlines(), 1):
+    content = _decode_text(listing, listing.read_bytes(), "lines '<mask path> <label id> <confidence>'")
+    for lineno, text in enumerate(content.splitlines(), 1):
         if not text.strip():
             continue
         where = f"{listing}, line {lineno}"
@@ -219,8 +245,13 @@ def read_ground_truth(gt_dir, scene: str, class_ids: Sequence[int]) -> tuple[Ins
         class_ids: the evaluated label ids.
     Returns:
         (instances, void): every distinct non-zero id whose label ``id // 1000`` is in ``class_ids`` is an
-        instance (rows in ascending id order, boxes and scores None); void is (V,) bool, True where the
-        label is not an evaluated class (unannotated elements included).
+        instance (rows in ascending id order, the order the official script walks them; boxes and scores
+        None); void is (V,) bool, True where the label is not an evaluated class (unannotated elements
+        included), as the script's void mask.
+    Raises:
+        BenchmarkFileError for a missing, binary or empty file, a value that is not an integer or is
+        negative, and a file whose non-zero values are all below 1000: raw label (or instance) ids
+        instead of ``label * 1000 + instance``, which would leave every class without GT.
     """
     path = Path(gt_dir) / f"{_check_scene(scene)}.txt"
     ids = _read_ints(path)
@@ -229,6 +260,13 @@ def read_ground_truth(gt_dir, scene: str, class_ids: Sequence[int]) -> tuple[Ins
     if np.any(ids < 0):
         line = int(np.flatnonzero(ids < 0)[0]) + 1
         raise BenchmarkFileError(f"{path}, line {line}: id {ids[line - 1]} is negative; expected label * 1000 + instance")
+    if ids.max() < 1000 and ids.max() > 0:
+        seen = np.unique(ids[ids != 0])
+        shown = ", ".join(map(str, seen[:10].tolist())) + (f", ... ({len(seen)} distinct)" if len(seen) > 10 else "")
+        raise BenchmarkFileError(f"{path}: every non-zero value is below 1000 (values seen: {shown}); expected "
+                                 "label_id * 1000 + instance_id per element (e.g. 5001 for instance 1 of label 5, "
+                                 "0 = unannotated): are these raw label or instance ids? Write GT with "
+                                 "ground_truth_ids() and write_ground_truth()")
     labels = ids // 1000
     evaluated = np.isin(labels, np.asarray(list(class_ids), dtype=np.int64))
     codes = np.unique(ids[evaluated & (ids != 0)])
@@ -237,14 +275,23 @@ def read_ground_truth(gt_dir, scene: str, class_ids: Sequence[int]) -> tuple[Ins
 
 
 def evaluate_folders(pred_dir, gt_dir, class_ids: Sequence[int], iou_thresholds: Sequence[float] = (0.25, 0.5),
-                     min_region_size: int = 1, class_names: Sequence[str] | None = None) -> APTable:
+                     min_region_size: int = 1, class_names: Sequence[str] | None = None,
+                     missing: str = "skip") -> APTable:
     """Evaluate a prediction folder against a GT folder, as the benchmark script does (mask AP).
 
     Every ``*.txt`` in the root of ``pred_dir`` (except the official results file
-    ``semantic_instance_evaluation.txt``) is one scene and needs ``<gt_dir>/<same name>``; GT scenes
-    without a prediction file are not evaluated. See :func:`priors3d.eval.instances.evaluate_instances`
-    for the arguments and the result.
+    ``semantic_instance_evaluation.txt``) is one scene and needs ``<gt_dir>/<same name>``, as in the
+    official script. See :func:`priors3d.eval.instances.evaluate_instances` for the other arguments and
+    the result.
+
+    Args:
+        missing: what to do with GT scenes (``<gt_dir>/*.txt``) that have no prediction file. "skip":
+            they are not evaluated, as the official script (which lists the prediction folder) does;
+            "count": their GT instances count as missed, as if their prediction files were empty. Both
+            warn once (:class:`MissingPredictionsWarning`, one line naming the scenes).
     """
+    if missing not in ("skip", "count"):
+        raise ValueError(f"missing={missing!r}; expected 'skip' (the official script's behaviour) or 'count'")
     pred_dir, gt_dir = Path(pred_dir), Path(gt_dir)
     for name, folder in (("pred_dir", pred_dir), ("gt_dir", gt_dir)):
         if not folder.is_dir():
@@ -252,6 +299,15 @@ def evaluate_folders(pred_dir, gt_dir, class_ids: Sequence[int], iou_thresholds:
     listings = sorted(p for p in pred_dir.glob("*.txt") if p.is_file() and p.name not in _RESULT_FILES)
     if not listings:
         raise BenchmarkFileError(f"{pred_dir} holds no prediction files (<scene>.txt)")
+    predicted = {p.name for p in listings}
+    unpredicted = sorted(p.stem for p in gt_dir.glob("*.txt")
+                         if p.is_file() and p.name not in predicted and p.name not in _RESULT_FILES)
+    if unpredicted:
+        shown = ", ".join(unpredicted[:10]) + (f", ... ({len(unpredicted)} in all)" if len(unpredicted) > 10 else "")
+        effect = ("not evaluated (as in the official script; evaluate_folders(..., missing='count') counts "
+                  "them as missed)" if missing == "skip" else "counted as missed (missing='count')")
+        warnings.warn(f"{len(unpredicted)} GT scene(s) in {gt_dir} have no prediction file in {pred_dir}: {shown}; "
+                      f"their instances are {effect}", MissingPredictionsWarning, stacklevel=2)
     preds, gts, voids = [], [], []
     for listing in listings:
         if not (gt_dir / listing.name).is_file():
@@ -260,5 +316,12 @@ def evaluate_folders(pred_dir, gt_dir, class_ids: Sequence[int], iou_thresholds:
         preds.append(read_predictions(pred_dir, listing.stem, num_elements=len(void)))
         gts.append(gt)
         voids.append(void)
+    if missing == "count":
+        for scene in unpredicted:
+            gt, void = read_ground_truth(gt_dir, scene, class_ids)
+            preds.append(Instances(np.zeros(0, dtype=np.int64), np.zeros((0, len(void)), dtype=bool),
+                                   scores=np.zeros(0)))
+            gts.append(gt)
+            voids.append(void)
     return evaluate_instances(preds, gts, class_ids, iou_thresholds, kind="mask", void=voids,
                               min_region_size=min_region_size, class_names=class_names)

@@ -1,43 +1,49 @@
 """Instance segmentation and detection AP with the ScanNet benchmark's semantics (Section 2.3.2.2,
 Eqs. 2.1-2.3; the metric of Tables 3.1-3.5, 3.10, 3.11 and 4.1-4.4: mAP@0.25 and mAP@0.5).
 
+This module reproduces ScanNet's official ``BenchmarkScripts/3d_evaluation/evaluate_semantic_instance.py``
+(a port of the Cityscapes evaluation; the version after the void fix of 2018-11-27, ScanNet issue #23).
 What is measured, per class and per IoU threshold, pooled over all scans:
 
-1. Each scan's predictions of the class are visited in descending confidence (ties: the earlier
-   prediction first). Each takes the still-unmatched ground truth (GT) instance of the same class with the
-   highest IoU (Eq. 2.1; ties: the earlier GT), if that IoU is *strictly* greater than the threshold:
-   a true positive (TP). GT instances left unmatched are false negatives.
-2. A prediction that found no free GT but has IoU > threshold with an already matched one is a
-   duplicate: a false positive (FP).
-3. A prediction that overlaps no GT of its class above the threshold is an FP, unless it is *ignored*:
-   it is dropped when (its elements in ``void`` + its elements in same-class GT instances that are too
-   small to be evaluated) / its size > threshold. ``void`` marks elements without a valid GT label.
-4. GT instances and predictions with fewer than ``min_region_size`` elements are skipped (the
-   benchmark uses 100 mesh vertices; 1 is the default here, for voxels). Only ``kind="mask"`` uses sizes.
-5. AP integrates the pooled precision/recall curve (Eqs. 2.2, 2.3) exactly as the benchmark script
-   does (:func:`average_precision`). A class with GT but no scored prediction has AP 0; a class without
-   GT has AP NaN and is left out of the mean.
+1. Size filter (``kind="mask"`` only): GT instances and predictions with fewer than ``min_region_size``
+   elements are not evaluated (the benchmark uses 100 mesh vertices; 1 is the default here, for voxels).
+   A skipped prediction is not counted at all; a skipped GT instance still matters for rule 3.
+2. Matching walks the scan's GT instances of the class in their order (``Instances`` rows; rows read
+   from a benchmark GT file come in ascending id, as the script walks them). Each GT instance looks at
+   the predictions of its class in their order (``Instances`` rows = the lines of the prediction file)
+   and skips those already *taken* by an earlier GT instance. Among the rest, those with IoU (Eq. 2.1)
+   *strictly* above the threshold are its candidates:
 
-How this relates to the official script (ScanNet ``BenchmarkScripts/3d_evaluation/
-evaluate_semantic_instance.py``, which follows Cityscapes): the script loops over the *GT* instances
-in file order; each GT takes the first not-yet-used prediction (in the order the prediction file lists
-them) with IoU > threshold, and when several predictions exceed the threshold for one GT, the GT keeps
-the highest confidence and each lower one is appended as an FP. Both rules produce the same pooled
-(confidence, TP/FP) pairs, hence the same AP, whenever every prediction exceeds the threshold with at
-most one GT. That always holds at thresholds >= 0.5 when GT instances do not overlap (IoU > 0.5 with a
-GT g needs more than half of the prediction inside g, which two disjoint GTs cannot both have). At 0.25
-a prediction can exceed the threshold with two GTs; the script then gives it to the GT listed first,
-even if a later, free GT fits it better or a more confident prediction would have taken that GT, so
-the TP counts can differ (the unit tests show such a case); also, a prediction that the script books
-as a duplicate FP of one GT stays available to later GTs and can be counted again as a TP. The script's
-"file order" is the iteration order of a dict keyed by mask path (arbitrary in Python 2). Two further
-details of the official script: its void mask tests the encoded per-vertex ids
-(``label * 1000 + instance``) against the class ids rather than ``id // 1000``, so for GT files in the
-benchmark format it marks no vertex and the void part of the ignore rule never applies there (pass
-``void=None`` to reproduce that); and it raises an error when a class has GT and predictions but every
-prediction is ignored, where this module returns AP 0. The benchmark's headline "AP" averages the
-thresholds 0.50, 0.55, ..., 0.90 (0.95 excluded): pass those as ``iou_thresholds`` and average
-``APTable.mean``.
+   - no candidate: the GT instance is missed (a false negative, FN);
+   - otherwise the *first* candidate is taken by this GT instance, which becomes one true positive (TP)
+     scored with the *highest* confidence among its candidates; every other candidate adds one false
+     positive (FP) with its own confidence (the script keeps the higher score of each pair and books
+     the lower one as an FP). Only the first candidate is taken: the others stay free, so a prediction
+     booked here as a duplicate FP can still be taken by a later GT instance (and counted again).
+
+   The first free candidate is taken even when a later GT instance fits it better, so at thresholds
+   below 0.5, where one prediction can exceed the threshold with two GT instances, the order decides
+   (e.g. a prediction covering most of two GT instances goes to the one listed first). At 0.5 and above
+   a mask exceeds the threshold with at most one of several disjoint GT masks, so the order only
+   chooses which duplicate is "taken", never the AP (overlapping GT boxes have no such guarantee).
+3. A prediction whose IoU exceeds the threshold with no same-class GT instance (evaluated or too small)
+   is an FP, unless it is *ignored*: (its elements in ``void`` + its elements in same-class GT instances
+   that are too small) / its size > threshold drops it from the list. ``void`` marks elements whose GT
+   label is not an evaluated class (unannotated, wall, floor, other classes). Overlap with a GT instance
+   of *another* class is not ignored: such a prediction is an FP. A prediction above the threshold with
+   a too-small GT instance only is dropped as well (its ignored share is then above the threshold too).
+4. AP integrates the pooled precision/recall curve exactly as the script does
+   (:func:`average_precision`: no precision envelope). A class with GT but no counted prediction has
+   AP 0; a class without GT has AP NaN and is left out of the mean.
+
+The benchmark's headline "AP" averages the thresholds 0.50, 0.55, ..., 0.90 (0.95 excluded, as the
+script's ``np.arange(0.5, 0.95, 0.05)``): pass those as ``iou_thresholds`` and average ``APTable.mean``.
+
+Where this module knowingly differs from the script: the script orders the predictions of a scan by
+iterating a dict keyed by mask path, which Python 2 (the script's language) does in hash order and
+Python 3 ports in file order; the file order is used here, so a Python-2 run can differ at thresholds
+below 0.5 in the rare case that the order matters (rule 2). The script fails with an error when a class
+has GT and predictions but every prediction is ignored or skipped; this module gives AP 0 there.
 
 ``kind="box"`` evaluates axis-aligned boxes (IoU from :func:`priors3d.geometry.boxes.box_iou`, no +1)
 with the same matching and integration and without the element-based parts (void, region sizes), as
@@ -58,6 +64,8 @@ __all__ = [
     "Instances",
     "APTable",
     "average_precision",
+    "InstanceMatches",
+    "match_instances",
     "match_predictions",
     "evaluate_instances",
     "default_class_names",
@@ -314,33 +322,101 @@ def average_precision(scores, is_tp, num_gt: int) -> float:
     return float(min(precision @ ((padded[:-2] - padded[2:]) / 2), 1.0))
 
 
-def match_predictions(iou, ignore_fraction, threshold: float) -> np.ndarray:
-    """Greedy confidence-order matching of one class in one scan (rules 1-3 of the module docstring).
+@dataclass(frozen=True)
+class InstanceMatches:
+    """The outcome of matching one class in one scan at one threshold (:func:`match_instances`).
 
-    Args:
-        iou: (P, G) float IoU between the class's predictions, already sorted by descending confidence,
-            and its evaluated GT instances.
-        ignore_fraction: (P,) float, (void overlap + overlap with too-small same-class GT) / size.
-        threshold: IoU threshold; a match needs IoU > threshold.
-    Returns:
-        (P,) int8: 1 true positive, 0 false positive, -1 ignored.
+    Attributes:
+        scores: (N,) float64 confidences of the counted entries: one per matched GT instance (the highest
+            confidence among its candidates) and one per false positive.
+        is_tp: (N,) bool, True for the matched GT instances' entries.
+        num_missed: GT instances without a match (false negatives).
+        taken_by: (P,) int64 per prediction: the GT column that took it, or -1.
+        status: (P,) int8 per prediction: 1 taken by a GT instance, -1 ignored (not counted), 0 otherwise
+            (counted as a false positive, once or more).
     """
+
+    scores: np.ndarray
+    is_tp: np.ndarray
+    num_missed: int
+    taken_by: np.ndarray
+    status: np.ndarray
+
+
+def _check_match_inputs(iou, ignore_fraction, threshold):
     iou = np.asarray(iou, dtype=np.float64)
     ignore_fraction = np.asarray(ignore_fraction, dtype=np.float64)
     if iou.ndim != 2 or ignore_fraction.shape != (iou.shape[0],):
         raise ValueError(f"iou must be (P, G) and ignore_fraction (P,), got {iou.shape} and {ignore_fraction.shape}")
+    if not (np.all(np.isfinite(iou)) and np.all(np.isfinite(ignore_fraction))):
+        raise ValueError("iou and ignore_fraction must be finite")
+    if not (isinstance(threshold, (int, float, np.floating, np.integer)) and 0.0 <= float(threshold) < 1.0):
+        raise ValueError(f"threshold={threshold!r} must be a number in [0, 1)")
+    return iou, ignore_fraction, float(threshold)
+
+
+def match_instances(iou, scores, ignore_fraction, threshold: float) -> InstanceMatches:
+    """Match one class in one scan as the ScanNet benchmark script does (rules 2 and 3 of the module
+    docstring): GT instance by GT instance, each takes the first free prediction above the threshold.
+
+    Args:
+        iou: (P, G) float IoU between the class's predictions, in file order (not sorted), and its
+            evaluated GT instances, in GT order.
+        scores: (P,) float confidences of the predictions.
+        ignore_fraction: (P,) float, (void overlap + overlap with too-small same-class GT) / size; all
+            zeros for boxes.
+        threshold: IoU threshold in [0, 1); a match needs IoU > threshold.
+    Returns:
+        :class:`InstanceMatches`: the (score, TP/FP) entries to pool for :func:`average_precision`, the
+        number of missed GT instances and a per-prediction view.
+    """
+    iou, ignore_fraction, threshold = _check_match_inputs(iou, ignore_fraction, threshold)
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.shape != (iou.shape[0],) or not np.all(np.isfinite(scores)):
+        raise ValueError(f"scores must be ({iou.shape[0]},) finite floats (one per iou row), got shape {scores.shape}")
+    num_pred, num_gt = iou.shape
     above = iou > threshold
-    free = np.ones(iou.shape[1], dtype=bool)
-    status = np.zeros(iou.shape[0], dtype=np.int8)
-    for p in range(iou.shape[0]):
-        candidates = above[p] & free
-        if candidates.any():
-            g = int(np.argmax(np.where(candidates, iou[p], -1.0)))
-            free[g] = False
-            status[p] = 1
-        elif not above[p].any() and ignore_fraction[p] > threshold:
-            status[p] = -1
-    return status
+    taken_by = np.full(num_pred, -1, dtype=np.int64)
+    tp_scores, fp_scores, missed = [], [], 0
+    for g in range(num_gt):
+        candidates = np.flatnonzero(above[:, g] & (taken_by < 0))
+        if candidates.size == 0:
+            missed += 1
+            continue
+        taken_by[candidates[0]] = g
+        cand_scores = scores[candidates]
+        best = int(np.argmax(cand_scores))
+        tp_scores.append(cand_scores[best])
+        fp_scores.extend(np.delete(cand_scores, best).tolist())
+    # Predictions above the threshold with an evaluated GT instance were handled above; the others are
+    # FPs unless their ignored share exceeds the threshold.
+    unmatched = ~above.any(axis=1)
+    ignored = unmatched & (ignore_fraction > threshold)
+    false_pos = unmatched & ~ignored
+    fp_scores.extend(scores[false_pos].tolist())
+    status = np.zeros(num_pred, dtype=np.int8)
+    status[ignored] = -1
+    status[taken_by >= 0] = 1
+    entries = np.array(tp_scores + fp_scores, dtype=np.float64)
+    is_tp = np.arange(len(entries)) < len(tp_scores)
+    return InstanceMatches(entries, is_tp, missed, taken_by, status)
+
+
+def match_predictions(iou, ignore_fraction, threshold: float) -> np.ndarray:
+    """Per-prediction outcome of :func:`match_instances` (the official GT-order matching).
+
+    Args:
+        iou: (P, G) float IoU between the class's predictions, in file order, and its evaluated GT
+            instances, in GT order.
+        ignore_fraction: (P,) float, (void overlap + overlap with too-small same-class GT) / size.
+        threshold: IoU threshold in [0, 1); a match needs IoU > threshold.
+    Returns:
+        (P,) int8: 1 taken by a GT instance, 0 counted as a false positive, -1 ignored. This view does not
+        carry everything AP needs (a matched GT instance is scored with its best candidate's confidence,
+        and a duplicate can be counted as an FP and then be taken); use :func:`match_instances` for that.
+    """
+    iou, ignore_fraction, threshold = _check_match_inputs(iou, ignore_fraction, threshold)
+    return match_instances(iou, np.zeros(iou.shape[0]), ignore_fraction, threshold).status
 
 
 def _scan_overlaps(pred: Instances, gt: Instances, kind: str, void):
@@ -384,13 +460,16 @@ def evaluate_instances(preds: list[Instances], gts: list[Instances], class_ids: 
     """Per-class AP of predicted instances against GT with ScanNet benchmark semantics (module docstring).
 
     Args:
-        preds: one :class:`Instances` per scan, with ``scores`` (and ``boxes`` for ``kind="box"``).
-        gts: one :class:`Instances` per scan, same order and element count as ``preds``.
+        preds: one :class:`Instances` per scan, with ``scores`` (and ``boxes`` for ``kind="box"``); rows in
+            the prediction file's order, which the matching follows (module docstring, rule 2).
+        gts: one :class:`Instances` per scan, same order and element count as ``preds``; rows in GT
+            order (ascending benchmark id, as :func:`~priors3d.eval.benchmark_files.read_ground_truth`
+            returns them).
         class_ids: the evaluated semantic ids (>= 1); instances of other classes are not evaluated.
         iou_thresholds: thresholds in [0, 1); a match needs IoU strictly above the threshold.
         kind: "mask" (IoU of element sets, Eq. 2.1) or "box" (IoU of the axis-aligned boxes).
-        void: optional per-scan (V,) bool, True where the GT has no valid label (ignore rule);
-            ``kind="mask"`` only.
+        void: optional per-scan (V,) bool, True where the GT label is not an evaluated class (the
+            script's void mask, used by the ignore rule); None: no element is void. ``kind="mask"`` only.
         min_region_size: GT and predictions with fewer elements are skipped (``kind="mask"`` only; the
             ScanNet benchmark uses :data:`SCANNET_MIN_REGION_SIZE` vertices).
         class_names: display names; default :func:`default_class_names`.
@@ -437,20 +516,18 @@ def evaluate_instances(preds: list[Instances], gts: list[Instances], class_ids: 
         big_gt = gsize >= min_region_size if kind == "mask" else np.ones(len(gt), dtype=bool)
         for ci, c in enumerate(class_ids):
             gt_c = gt.classes == c
-            valid_gt = np.flatnonzero(gt_c & big_gt)
+            valid_gt = np.flatnonzero(gt_c & big_gt)  # GT order: rows as given
             small_gt = gt_c & ~big_gt
-            p_idx = np.flatnonzero((pred.classes == c) & big_pred)
-            p_idx = p_idx[np.argsort(-pred.scores[p_idx], kind="stable")]
+            p_idx = np.flatnonzero((pred.classes == c) & big_pred)  # file order: rows as given, not sorted
             num_gt[ci] += len(valid_gt)
             num_pred[ci] += len(p_idx)
             ignored = void_inter[p_idx] + inter[np.ix_(p_idx, np.flatnonzero(small_gt))].sum(axis=1)
             ignore_fraction = np.divide(ignored, psize[p_idx], out=np.zeros(len(p_idx)), where=psize[p_idx] > 0)
             sub_iou = iou[np.ix_(p_idx, valid_gt)]
             for ti, th in enumerate(thresholds):
-                status = match_predictions(sub_iou, ignore_fraction, th)
-                kept = status >= 0
-                scores[ci][ti].append(pred.scores[p_idx][kept])
-                is_tp[ci][ti].append(status[kept] == 1)
+                m = match_instances(sub_iou, pred.scores[p_idx], ignore_fraction, th)
+                scores[ci][ti].append(m.scores)
+                is_tp[ci][ti].append(m.is_tp)
     ap = np.array([[average_precision(np.concatenate(scores[ci][ti]), np.concatenate(is_tp[ci][ti]), int(num_gt[ci]))
                     for ti in range(T)] for ci in range(C)])
     return APTable(class_ids, names, thresholds, ap, num_gt, num_pred, kind=kind, min_region_size=int(min_region_size))
