@@ -128,7 +128,7 @@ def _train_enet(args) -> int:
     defaults = {k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None}
     try:
         m = train_enet(args.data_dir, args.out, batch_size=args.batch_size, seed=args.seed, resume=args.resume,
-                       progress=not args.no_progress, **defaults)
+                       overwrite=args.force, progress=not args.no_progress, **defaults)
     except ValueError as exc:  # bad arguments, a missing dataset, a checkpoint of another run
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -150,7 +150,20 @@ def _data_dir(args) -> Path:
     return Path(args.data_dir) if args.data_dir else default_data_dir(quick=args.preset == "quick")
 
 
+def _stage_steps(text: str, stages) -> tuple:
+    """``--steps`` "A,B,C" -> (A, B, C): one positive integer per stage of the model."""
+    try:
+        steps = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        steps = ()
+    if len(steps) != len(stages) or min(steps, default=0) < 1:
+        raise ValueError(f"--steps={text!r}; expected {len(stages)} positive integers "
+                         f"{','.join(s.upper() for s in stages)}, one per training stage")
+    return steps
+
+
 def _train_sis(args) -> int:
+    from .models.sis import STAGES
     from .train.sis import RECIPES, VARIANTS, train_sis
 
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
@@ -160,16 +173,10 @@ def _train_sis(args) -> int:
             raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
         recipe = RECIPES[args.preset]
         if args.steps is not None:
-            try:
-                steps = tuple(int(v) for v in args.steps.split(","))
-            except ValueError:
-                steps = ()
-            if len(steps) != 3 or min(steps) < 1:
-                raise ValueError(f"--steps={args.steps!r}; expected three positive integers RPN,CLASSIFIER,MASK")
-            recipe = dataclasses.replace(recipe, steps=steps)
+            recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, STAGES))
         for variant in variants:
             s = train_sis(_data_dir(args), args.out, variant=variant, recipe=recipe, enet_path=enet,
-                          seed=args.seed, resume=args.resume, progress=not args.no_progress)
+                          seed=args.seed, resume=args.resume, overwrite=args.force, progress=not args.no_progress)
             print(f"3D-SIS {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
                   f"{s['train_seconds']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items())}) "
                   f"-> {s['checkpoint']}")
@@ -199,8 +206,10 @@ def _eval_sis(args) -> int:
 
 
 def _eval_instances(args) -> int:
+    import warnings
+
     from .classes import CLASSES, THING_NAMES
-    from .eval.benchmark_files import evaluate_folders
+    from .eval.benchmark_files import MissingPredictionsWarning, evaluate_folders
     from .eval.instances import SCANNET_BENCHMARK_CLASS_IDS, SCANNET_BENCHMARK_CLASS_NAMES, SCANNET_MIN_REGION_SIZE
     from .io import write_json
 
@@ -209,10 +218,18 @@ def _eval_instances(args) -> int:
     else:  # the official 18 NYU40 classes on mesh vertices, with the benchmark's 100-vertex minimum
         ids, names, default_min = SCANNET_BENCHMARK_CLASS_IDS, SCANNET_BENCHMARK_CLASS_NAMES, SCANNET_MIN_REGION_SIZE
     min_region_size = default_min if args.min_region_size is None else args.min_region_size
-    try:
-        table = evaluate_folders(args.pred, args.gt, ids, min_region_size=min_region_size, class_names=names)
-    except (ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    with warnings.catch_warnings(record=True) as caught:  # each warning printed as one "warning: ..." line
+        warnings.simplefilter("always", MissingPredictionsWarning)
+        try:
+            table = evaluate_folders(args.pred, args.gt, ids, min_region_size=min_region_size, class_names=names)
+        except (ValueError, OSError) as exc:
+            error = exc
+        else:
+            error = None
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    if error is not None:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     print(table.format(title=f"Instance AP ({args.classes} classes): {args.pred} vs {args.gt}"))
     if args.json:
@@ -284,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     enet.add_argument("--lr", type=float, default=None, help="Adam's peak learning rate")
     enet.add_argument("--seed", type=int, default=0)
     enet.add_argument("--resume", action="store_true", help="continue from --out/enet.pt if it exists")
+    enet.add_argument("--force", action="store_true", help="replace an existing --out/enet.pt (a fresh run)")
     enet.add_argument("--no-progress", action="store_true", help="no progress bars")
     enet.set_defaults(run=_train_enet)
 
@@ -295,10 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
     sis.add_argument("--variant", default="all", help="geo, geo+1view, geo+3views, geo+5views or all")
     sis.add_argument("--enet", default=None, help="trained 2D encoder (default: --out/enet.pt)")
     sis.add_argument("--steps", default=None,
-                     help="steps per stage as RPN,CLASSIFIER,MASK (default: the preset's, see "
+                     help="steps per stage as RPN,CLASSIFIER,MASK, one per stage (default: the preset's, see "
                           "priors3d.train.sis.RECIPES; the preset's last lr_decay_steps steps run at lr / 10)")
     sis.add_argument("--seed", type=int, default=0)
     sis.add_argument("--resume", action="store_true", help="continue from --out/sis_<variant>.pt if it exists")
+    sis.add_argument("--force", action="store_true", help="replace an existing --out/sis_<variant>.pt (a fresh run)")
     sis.add_argument("--no-progress", action="store_true", help="no progress bars")
     sis.set_defaults(run=_train_sis)
 

@@ -1,9 +1,9 @@
-"""Conversions between 3D representations: point clouds, occupancy grids, SDF/TSDF grids, meshes and
-a small implicit (neural) signed distance function.
+"""Conversions between 3D representations: point clouds, occupancy grids, SDF/TSDF grids and meshes.
 
 The dissertation's Section 2.1 introduces these representations: point clouds (2.1.1), voxel grids
 holding occupancy or (truncated) signed distances (2.1.2), meshes (2.1.3) and implicit neural
-representations such as DeepSDF (2.1.4). This module converts between them:
+representations such as DeepSDF (2.1.4: :mod:`priors3d.models.implicit`, trained by
+:func:`priors3d.train.implicit.fit_implicit_sdf`). This module converts between the explicit ones:
 
 =====================  =========================================  ==========================
 from                   to                                         function
@@ -15,8 +15,6 @@ watertight mesh        solid occupancy grid                       :func:`mesh_to
 watertight mesh        SDF at points / on a grid (metres)         :func:`signed_distance`, :func:`mesh_to_sdf`
 SDF (metres)           TSDF (voxel units, clamped)                :func:`sdf_to_tsdf`
 SDF / TSDF grid        mesh (marching cubes)                      :func:`marching_cubes`
-watertight mesh        implicit SDF (an MLP)                      :func:`fit_implicit_sdf`
-implicit SDF           SDF grid / mesh                            :func:`implicit_to_sdf`, :func:`implicit_to_mesh`
 =====================  =========================================  ==========================
 
 Volumes are numpy arrays or torch tensors indexed [x, y, z] on a :class:`~priors3d.geometry.VoxelGrid`;
@@ -34,18 +32,18 @@ functions check ``trimesh.Trimesh.is_watertight`` and raise a ValueError otherwi
 from __future__ import annotations
 
 import math
-import numbers
 
 import numpy as np
 import open3d as o3d
 import torch
 import trimesh
 from skimage import measure
-from tqdm.auto import trange
 
 from .geometry import VoxelGrid
+from .validation import check_int, check_positive
 
 __all__ = [
+    "check_mesh",
     "points_to_occupancy",
     "signed_distance",
     "mesh_to_sdf",
@@ -54,10 +52,6 @@ __all__ = [
     "sample_surface",
     "points_to_mesh",
     "marching_cubes",
-    "ImplicitSDF",
-    "fit_implicit_sdf",
-    "implicit_to_sdf",
-    "implicit_to_mesh",
 ]
 
 # Rays cast per query point to decide inside/outside (majority vote). One ray can be fooled when it
@@ -90,7 +84,7 @@ def _check_points(points, name: str = "points") -> np.ndarray:
     return arr.astype(np.float64, copy=False)
 
 
-def _check_mesh(mesh, name: str = "mesh", watertight: bool = False) -> trimesh.Trimesh:
+def check_mesh(mesh, name: str = "mesh", watertight: bool = False) -> trimesh.Trimesh:
     if not isinstance(mesh, trimesh.Trimesh):
         raise TypeError(f"{name} must be a trimesh.Trimesh, got {type(mesh).__name__}")
     if len(mesh.faces) == 0:
@@ -102,22 +96,6 @@ def _check_mesh(mesh, name: str = "mesh", watertight: bool = False) -> trimesh.T
             "vertices (mesh.merge_vertices()), fill holes (trimesh.repair.fill_holes) or use a closed mesh"
         )
     return mesh
-
-
-def _check_positive(value, name: str, unit: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a number ({unit}), got {type(value).__name__} {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}={value!r} must be a positive, finite number ({unit})")
-    return float(value)
-
-
-def _check_count(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    if value < 1:
-        raise ValueError(f"{name}={value!r} must be at least 1")
-    return int(value)
 
 
 def _raycasting_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
@@ -200,7 +178,7 @@ def signed_distance(mesh: trimesh.Trimesh, points) -> np.ndarray:
     Raises:
         ValueError: the mesh is not watertight (trimesh's ``is_watertight``), or points is not (N, 3).
     """
-    mesh = _check_mesh(mesh, watertight=True)
+    mesh = check_mesh(mesh, watertight=True)
     pts = _check_points(points)
     if len(pts) == 0:
         return np.zeros(0, dtype=np.float32)
@@ -221,7 +199,7 @@ def mesh_to_sdf(mesh: trimesh.Trimesh, grid: VoxelGrid) -> np.ndarray:
         ValueError: the mesh is not watertight (trimesh's ``is_watertight``).
     """
     grid = _check_grid(grid)
-    mesh = _check_mesh(mesh, watertight=True)
+    mesh = check_mesh(mesh, watertight=True)
     return signed_distance(mesh, grid.centers().reshape(-1, 3)).reshape(grid.shape)
 
 
@@ -244,7 +222,7 @@ def mesh_to_occupancy(mesh: trimesh.Trimesh, grid: VoxelGrid) -> np.ndarray:
         ValueError: the mesh is not watertight (trimesh's ``is_watertight``).
     """
     grid = _check_grid(grid)
-    mesh = _check_mesh(mesh, watertight=True)
+    mesh = check_mesh(mesh, watertight=True)
     return _inside(mesh, grid.centers().reshape(-1, 3)).reshape(grid.shape)
 
 
@@ -266,8 +244,8 @@ def sdf_to_tsdf(sdf_metres, voxel_size: float, trunc_voxels: float = 3.0):
         float32 of the same shape: a numpy array for numpy / number input, a torch tensor on the
         input's device for torch input.
     """
-    voxel_size = _check_positive(voxel_size, "voxel_size", "metres")
-    trunc = _check_positive(trunc_voxels, "trunc_voxels", "voxels")
+    voxel_size = check_positive("voxel_size", voxel_size, "metres")
+    trunc = check_positive("trunc_voxels", trunc_voxels, "voxels")
     if isinstance(sdf_metres, torch.Tensor):
         if sdf_metres.dtype == torch.bool or sdf_metres.is_complex():
             raise TypeError(f"sdf_metres must hold real signed distances in metres, got a tensor of dtype {sdf_metres.dtype}")
@@ -300,8 +278,8 @@ def sample_surface(mesh: trimesh.Trimesh, num_points: int, seed: int = 0, return
         points (N, 3) float64 metres, colors (N, 3) uint8 RGB, normals (N, 3) float64 unit vectors
         [, faces (N,) int64].
     """
-    mesh = _check_mesh(mesh)
-    num_points = _check_count(num_points, "num_points")
+    mesh = check_mesh(mesh)
+    num_points = check_int("num_points", num_points, 1)
     areas = np.asarray(mesh.area_faces, dtype=np.float64)
     total = areas.sum()
     if not (np.isfinite(total) and total > 0):
@@ -356,11 +334,11 @@ def points_to_mesh(points, normals, colors=None, depth: int = 7, density_trim: f
         raise ValueError(f"normals has shape {nrm.shape}, expected {pts.shape} to match points")
     if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
         raise ValueError("points and normals must be finite (remove NaN / inf rows first)")
-    depth = _check_count(depth, "depth")
+    depth = check_int("depth", depth, 1)
     if depth > 12:
         raise ValueError(f"depth={depth} must be at most 12 (the octree has 2**depth cells per side)")
     if density_trim is not None:
-        density_trim = _check_positive(density_trim, "density_trim", "log-density units, or None")
+        density_trim = check_positive("density_trim", density_trim, "log-density units, or None")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.normals = o3d.utility.Vector3dVector(nrm)
     if colors is not None:
@@ -436,220 +414,3 @@ def marching_cubes(volume, grid: VoxelGrid, level: float = 0.0, valid=None, colo
 
 
 # --- implicit neural SDF (DeepSDF for one shape) -------------------------------------------------
-class ImplicitSDF(torch.nn.Module):
-    """An MLP that maps a 3D point to its signed distance: a DeepSDF for one shape (Section 2.1.4).
-
-    DeepSDF (Park et al. 2019) uses 8 layers of 512 units and feeds the input again into the middle
-    layer (a skip connection); this is the same design, smaller: ``num_layers`` hidden layers of
-    ``hidden`` ReLU units, with the input concatenated to the input of hidden layer
-    ``num_layers // 2``, and a linear output. Without a shape code it represents a single shape.
-
-    The network works in *normalised* coordinates ``u = (x - center) / scale`` (the shape inside
-    [-1, 1]^3) and predicts the SDF in those units; :meth:`forward` converts both ways, so callers use
-    metres. ``center`` and ``scale`` are buffers, saved in the ``state_dict``.
-
-    Args:
-        hidden: width of each hidden layer.
-        num_layers: number of hidden layers (>= 2).
-        center: (3,) world point, metres, mapped to u = 0.
-        scale: metres per normalised unit, > 0.
-
-    Shapes: ``forward(xyz)`` takes (..., 3) float points in metres and returns (...) float32 signed
-    distances in metres (positive outside).
-    """
-
-    def __init__(self, hidden: int = 128, num_layers: int = 4, center=(0.0, 0.0, 0.0), scale: float = 1.0):
-        super().__init__()
-        hidden = _check_count(hidden, "hidden")
-        num_layers = _check_count(num_layers, "num_layers")
-        if num_layers < 2:
-            raise ValueError(f"num_layers={num_layers} must be at least 2 (the skip connection joins the middle)")
-        center = np.asarray(center, dtype=np.float64)
-        if center.shape != (3,) or not np.isfinite(center).all():
-            raise ValueError(f"center={center.tolist()!r} must be 3 finite numbers (metres)")
-        scale = _check_positive(scale, "scale", "metres")
-        self.skip = num_layers // 2
-        layers = []
-        for i in range(num_layers):
-            fan_in = 3 if i == 0 else hidden + (3 if i == self.skip else 0)
-            layers.append(torch.nn.Linear(fan_in, hidden))
-        self.layers = torch.nn.ModuleList(layers)
-        self.out = torch.nn.Linear(hidden, 1)
-        self.register_buffer("center", torch.tensor(center, dtype=torch.float32))
-        self.register_buffer("scale", torch.tensor(scale, dtype=torch.float32))
-
-    def normalized_sdf(self, u: torch.Tensor) -> torch.Tensor:
-        """(..., 3) normalised points -> (...) SDF in normalised units (what is trained)."""
-        h = u
-        for i, layer in enumerate(self.layers):
-            if i == self.skip:
-                h = torch.cat([h, u], -1)
-            h = torch.relu(layer(h))
-        return self.out(h).squeeze(-1)
-
-    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
-        if not isinstance(xyz, torch.Tensor):
-            raise TypeError(f"xyz must be a torch.Tensor of shape (..., 3), got {type(xyz).__name__}")
-        if xyz.shape[-1:] != (3,):
-            raise ValueError(f"xyz must have shape (..., 3), got {tuple(xyz.shape)}")
-        u = (xyz.to(self.center.dtype) - self.center) / self.scale
-        return self.normalized_sdf(u) * self.scale
-
-
-def _training_samples(mesh, num_samples, surface_fraction, noise, center, scale, rng):
-    """Points (normalised, float32) and their normalised SDF, DeepSDF-style."""
-    num_surface = int(round(num_samples * surface_fraction))
-    num_uniform = num_samples - num_surface
-    surface, _, _ = sample_surface(mesh, max(num_surface, 1), seed=int(rng.integers(2**31)))
-    u_surface = (surface[:num_surface] - center) / scale
-    sigmas = np.asarray(noise, dtype=np.float64)[np.arange(num_surface) % len(noise)]
-    near = u_surface + rng.normal(size=u_surface.shape) * sigmas[:, None]
-    uniform = rng.uniform(-1.1, 1.1, size=(num_uniform, 3))
-    u = np.concatenate([near, uniform]).astype(np.float32)
-    sdf = signed_distance(mesh, u.astype(np.float64) * scale + center) / scale
-    return u, sdf.astype(np.float32)
-
-
-def _train_implicit(model, u, target, steps, batch_size, clamp, lr, scale, seed, progress) -> list[float]:
-    """Adam on the clamped L1 loss (see :func:`fit_implicit_sdf`); returns per-step losses in metres."""
-    batches = torch.Generator(device="cpu").manual_seed(seed)
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps, eta_min=lr / 20)
-    losses = []
-    bar = trange(steps, desc="fit implicit SDF", disable=not progress, leave=False)
-    for step in bar:
-        idx = torch.randint(0, len(u), (batch_size,), generator=batches).to(u.device)
-        pred = model.normalized_sdf(u[idx]).clamp(-clamp, clamp)
-        loss = (pred - target[idx]).abs().mean()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        schedule.step()
-        losses.append(float(loss.detach()) * scale)
-        if progress and (step % 25 == 0 or step == steps - 1):
-            bar.set_postfix(loss_m=f"{losses[-1]:.4f}")
-    return losses
-
-
-def fit_implicit_sdf(
-    mesh: trimesh.Trimesh,
-    steps: int = 500,
-    *,
-    hidden: int = 128,
-    num_layers: int = 4,
-    num_samples: int = 100_000,
-    surface_fraction: float = 0.8,
-    noise=(0.05, 0.015),
-    clamp: float = 0.1,
-    batch_size: int = 2048,
-    lr: float = 2e-3,
-    seed: int = 0,
-    device="cpu",
-    progress: bool = True,
-):
-    """Fit an :class:`ImplicitSDF` to one watertight mesh, as DeepSDF does per shape (Section 2.1.4).
-
-    Training data, drawn once (normalised units: the mesh's bounding box is centred and scaled so its
-    largest half-extent is 1):
-
-    * ``surface_fraction`` of ``num_samples`` points near the surface: area-weighted surface samples
-      (:func:`sample_surface`) moved by Gaussian noise, alternating the standard deviations in
-      ``noise`` (DeepSDF's variances 0.0025 and 0.00025 are these 0.05 and 0.015);
-    * the rest uniform in the box [-1.1, 1.1]^3 around the shape;
-
-    each with its exact signed distance (:func:`signed_distance`). Every step draws ``batch_size`` of
-    them at random and minimises DeepSDF's clamped L1 loss
-
-        L = mean | clamp(f(u), -δ, δ) - clamp(s, -δ, δ) |,   δ = ``clamp`` (DeepSDF: 0.1),
-
-    which spends the network's capacity near the surface (farther than δ only the sign matters),
-    with Adam and a cosine learning-rate decay from ``lr`` to ``lr / 20``.
-
-    Args:
-        mesh: a watertight trimesh.Trimesh in metres.
-        steps: optimisation steps, >= 1.
-        hidden, num_layers: the MLP's size (see :class:`ImplicitSDF`).
-        num_samples: number of training points.
-        surface_fraction: share of them near the surface, in [0, 1].
-        noise: standard deviations (normalised units) of the perturbation of surface samples.
-        clamp: δ in normalised units (a fraction of the shape's largest half-extent), > 0.
-        batch_size: points per step.
-        lr: Adam's initial learning rate.
-        seed: seeds the samples, the initialisation and the batches (the global torch RNG is left
-            untouched).
-        device: torch device to train on.
-        progress: show a ``tqdm.auto`` progress bar.
-    Returns:
-        (model, losses): the trained ImplicitSDF in eval mode on ``device`` (metres in, metres out),
-        and the list of ``steps`` per-step losses as floats, converted to metres (``L * scale``).
-    """
-    mesh = _check_mesh(mesh, watertight=True)
-    steps = _check_count(steps, "steps")
-    num_samples = _check_count(num_samples, "num_samples")
-    batch_size = _check_count(batch_size, "batch_size")
-    clamp = _check_positive(clamp, "clamp", "normalised units")
-    lr = _check_positive(lr, "lr", "a learning rate")
-    if not (isinstance(surface_fraction, numbers.Real) and 0.0 <= surface_fraction <= 1.0):
-        raise ValueError(f"surface_fraction={surface_fraction!r} must be a number in [0, 1]")
-    noise = tuple(float(n) for n in np.atleast_1d(np.asarray(noise, dtype=np.float64)))
-    if not noise or min(noise) < 0 or not np.isfinite(noise).all():
-        raise ValueError(f"noise={noise!r} must be one or more non-negative standard deviations")
-    device = torch.device(device)
-
-    lower, upper = np.asarray(mesh.bounds[0], np.float64), np.asarray(mesh.bounds[1], np.float64)
-    center = (lower + upper) / 2
-    scale = float((upper - lower).max() / 2)
-    if not scale > 0:
-        raise ValueError(f"mesh has an empty bounding box {lower.tolist()}..{upper.tolist()}")
-    rng = np.random.default_rng(seed)
-    u, target = _training_samples(mesh, num_samples, surface_fraction, noise, center, scale, rng)
-    u = torch.from_numpy(u).to(device)
-    target = torch.from_numpy(target).to(device).clamp(-clamp, clamp)
-
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = ImplicitSDF(hidden, num_layers, center=center, scale=scale)
-    model = model.to(device).train()
-    losses = _train_implicit(model, u, target, steps, batch_size, clamp, lr, scale, seed, progress)
-    return model.eval(), losses
-
-
-@torch.no_grad()
-def implicit_to_sdf(model: torch.nn.Module, grid: VoxelGrid, batch_size: int = 65536) -> np.ndarray:
-    """Evaluate an implicit SDF at every voxel centre of ``grid`` (any resolution: Section 2.1.4).
-
-    Args:
-        model: a module mapping (N, 3) float32 points in metres to (N,) signed distances in metres,
-            e.g. :class:`ImplicitSDF`; it runs on the device of its first parameter.
-        grid: the voxel grid.
-        batch_size: points per forward pass.
-    Returns:
-        (X, Y, Z) float32 numpy array, metres.
-    """
-    if not isinstance(model, torch.nn.Module):
-        raise TypeError(f"model must be a torch.nn.Module mapping (N, 3) points to (N,) distances, got {type(model).__name__}")
-    grid = _check_grid(grid)
-    batch_size = _check_count(batch_size, "batch_size")
-    param = next(model.parameters(), None)
-    device = param.device if param is not None else torch.device("cpu")
-    was_training = model.training
-    model.eval()
-    centres = torch.from_numpy(grid.centers().reshape(-1, 3).astype(np.float32))
-    out = torch.empty(len(centres), dtype=torch.float32)
-    for start in range(0, len(centres), batch_size):
-        chunk = centres[start:start + batch_size].to(device)
-        pred = model(chunk)
-        if pred.shape != (len(chunk),):
-            pred = pred.reshape(-1)
-            if pred.shape != (len(chunk),):
-                raise ValueError(f"model returned shape {tuple(pred.shape)} for {len(chunk)} points, expected ({len(chunk)},)")
-        out[start:start + batch_size] = pred.float().cpu()
-    model.train(was_training)
-    return out.reshape(grid.shape).numpy()
-
-
-def implicit_to_mesh(model: torch.nn.Module, grid: VoxelGrid, batch_size: int = 65536) -> trimesh.Trimesh:
-    """Mesh the zero level set of an implicit SDF: :func:`implicit_to_sdf` on ``grid``, then
-    :func:`marching_cubes` (world coordinates, metres). A finer grid gives a finer mesh from the
-    same network."""
-    return marching_cubes(implicit_to_sdf(model, grid, batch_size), grid, level=0.0)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from priors3d.geometry.boxes import box_iou, encode_boxes
+from priors3d.nn.matching import IGNORE, NEGATIVE, POSITIVE
 from priors3d.nn import (
     AnchorGenerator,
     Matcher,
@@ -103,21 +104,37 @@ def test_assign_level_picks_the_best_fitting_anchor_shape():
 # --- matcher and sampler ---------------------------------------------------------------------------
 
 
+RPN_RULE = ([0.15, 0.35], [NEGATIVE, IGNORE, POSITIVE])
+
+
 def test_matcher_thresholds_and_low_quality_rule():
     iou = torch.tensor([[0.10, 0.35, 0.20, 0.00, 0.30], [0.14, 0.90, 0.15, 0.05, 0.00]])
-    matched, labels = Matcher(0.35, 0.15)(iou)
+    matched, labels = Matcher(*RPN_RULE)(iou)
     assert labels.dtype == torch.int8 and matched.dtype == torch.long
     assert labels.tolist() == [0, 1, -1, 0, -1]  # 0.35 is positive, 0.15 is not negative
     assert matched.tolist() == [1, 1, 0, 1, 0]
-    _, labels_lq = Matcher(0.35, 0.15, allow_low_quality=True)(iou)
+    _, labels_lq = Matcher(*RPN_RULE, allow_low_quality=True)(iou)
     assert labels_lq.tolist() == [0, 1, -1, 0, -1]  # box 0's best anchor (0.35) is already positive
     iou[0, 1] = 0.2
-    _, labels_lq = Matcher(0.35, 0.15, allow_low_quality=True)(iou)
+    _, labels_lq = Matcher(*RPN_RULE, allow_low_quality=True)(iou)
     assert labels_lq.tolist() == [0, 1, -1, 0, 1]  # box 0's best anchor is now anchor 4 (0.30)
-    matched, labels = Matcher()(torch.zeros(0, 4))
+    matched, labels = Matcher(*RPN_RULE)(torch.zeros(0, 4))
     assert labels.tolist() == [0, 0, 0, 0] and matched.tolist() == [-1] * 4
-    with pytest.raises(ValueError):
-        Matcher(0.2, 0.3)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        Matcher([0.3, 0.2], [NEGATIVE, IGNORE, POSITIVE])
+    with pytest.raises(ValueError, match="labels"):
+        Matcher([0.5], [POSITIVE])
+
+
+def test_matcher_intervals_against_a_slow_reference():
+    """Each IoU gets the label of the interval it falls in, an IoU on a threshold the interval above."""
+    thresholds, names = [0.0, 0.5, 0.5], [IGNORE, NEGATIVE, IGNORE, POSITIVE]  # classifier RoIs: bg [0, 0.5)
+    iou = torch.tensor([[0.0, 0.2, 0.4999, 0.5, 0.7, 1.0]])
+    _, labels = Matcher(thresholds, names)(iou)
+    slow = [names[sum(v >= t for t in thresholds)] for v in iou[0].tolist()]
+    assert labels.tolist() == slow == [0, 0, 0, 1, 1, 1]
+    _, labels = Matcher([0.1, 0.3, 0.5], [IGNORE, NEGATIVE, IGNORE, POSITIVE])(iou)
+    assert labels.tolist() == [-1, 0, -1, 1, 1, 1]
 
 
 def test_sample_labels_balances_and_is_reproducible():
@@ -309,3 +326,17 @@ def test_rpn_state_dict_carries_anchor_sizes_and_validates_inputs():
     with pytest.raises(ValueError, match="in_channels"):
         RegionProposalNetwork([8], SIZES, stride=4)
     assert math.isclose(rpn.smooth_l1_beta, 1 / 9)
+
+
+def test_split_anchor_sizes_axis_rule_separates_table_3_7():
+    voxel = 1.5 / 32
+    small = np.array([(8, 8, 9), (14, 14, 11), (14, 14, 20)], float)
+    large = np.array([(21, 7, 38), (7, 21, 39), (32, 15, 18), (15, 31, 17), (53, 24, 22), (24, 53, 22),
+                      (28, 4, 22), (4, 28, 22), (18, 46, 8), (46, 18, 8), (9, 9, 35)], float)
+    got_small, got_large = split_anchor_sizes(np.concatenate([small, large]), voxel, rule="axis")
+    np.testing.assert_array_equal(got_small, small)
+    np.testing.assert_array_equal(got_large, large)
+    by_volume = split_anchor_sizes(np.concatenate([small, large]), voxel)  # the text's 1 m^3 rule
+    assert len(by_volume[1]) == 2
+    with pytest.raises(ValueError, match="rule='size'"):
+        split_anchor_sizes(small, voxel, rule="size")

@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import priors3d.train.enet as enet_training
+import priors3d.train.loop as training_loop
 from priors3d.cli import main
 from priors3d.data.prepare import LABEL_FILL_VOXELS, frame_semantic_labels
 from priors3d.data.scan import load_scan
@@ -273,19 +273,19 @@ def test_train_checkpoint_metrics_resume_and_reproducibility(tmp_path, monkeypat
     assert 0.0 <= written["miou"] <= 1.0 and 0.0 <= written["pixel_accuracy"] <= 1.0
     assert written["train_frames"] == 32 and written["frames"] == 16 and written["resumed_from"] == 0
     state = load_checkpoint(tmp_path / "a" / "enet.pt")
-    assert state["step"] == 3 and len(state["extra"]["log"]) == 3 and state["config"]["kind"] == "enet"
+    assert state["step"] == 3 and len(state["extra"]["log"]) == 3 and state["kind"] == "enet"
 
     # interrupted after the step-2 checkpoint, then resumed: the same parameters as the straight run
-    real_save = enet_training.save_checkpoint
+    real_save = training_loop.save_checkpoint
 
     def save_then_stop(path, **kwargs):
         real_save(path, **kwargs)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(enet_training, "save_checkpoint", save_then_stop)
+    monkeypatch.setattr(training_loop, "save_checkpoint", save_then_stop)
     with pytest.raises(KeyboardInterrupt):
         train_enet(DATA, tmp_path / "b", steps=3, progress=False, checkpoint_every=2)
-    monkeypatch.setattr(enet_training, "save_checkpoint", real_save)
+    monkeypatch.setattr(training_loop, "save_checkpoint", real_save)
     assert load_checkpoint(tmp_path / "b" / "enet.pt")["step"] == 2
     resumed = train_enet(DATA, tmp_path / "b", steps=3, progress=False, checkpoint_every=2, resume=True)
     assert resumed["resumed_from"] == 2 and load_checkpoint(tmp_path / "b" / "enet.pt")["step"] == 3
@@ -304,8 +304,8 @@ def test_train_checkpoint_metrics_resume_and_reproducibility(tmp_path, monkeypat
 
 
 def test_load_enet_refuses_other_checkpoints(tmp_path):
-    save_checkpoint(tmp_path / "other.pt", model=torch.nn.Linear(2, 2), step=0, config={"kind": "sis"})
-    with pytest.raises(CheckpointError, match=r"other\.pt: not an ENet checkpoint"):
+    save_checkpoint(tmp_path / "other.pt", model=torch.nn.Linear(2, 2), step=0, config={}, kind="sis")
+    with pytest.raises(CheckpointError, match=r"other\.pt: holds a 'sis' model, expected 'enet'"):
         load_enet(tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not found"):
         load_enet(tmp_path / "none.pt")
@@ -319,5 +319,14 @@ def test_cli_train_enet(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "val mIoU" in printed and "bookshelf" in printed
     assert (tmp_path / "enet.pt").exists() and (tmp_path / "enet_metrics.json").exists()
-    assert main(["train", "enet", "--data-dir", str(tmp_path / "missing"), "--out", str(tmp_path)]) == 2
+    assert main(["train", "enet", "--data-dir", str(tmp_path / "missing"), "--out", str(tmp_path / "new")]) == 2
     assert "dataset.json" in capsys.readouterr().err
+    # a second fresh run would replace the trained encoder: refused, naming the file and the ways on
+    before = (tmp_path / "enet.pt").read_bytes()
+    assert main(["train", "enet", "--data-dir", str(DATA), "--out", str(tmp_path), "--steps", "1",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "enet.pt") in err and "--resume" in err and "--force" in err
+    assert (tmp_path / "enet.pt").read_bytes() == before
+    assert main(["train", "enet", "--data-dir", str(DATA), "--out", str(tmp_path), "--steps", "1",
+                 "--no-progress", "--force"]) == 0

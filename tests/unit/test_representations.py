@@ -9,11 +9,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from priors3d.geometry import VoxelGrid
+from priors3d.models.implicit import ImplicitSDF, implicit_to_mesh, implicit_to_sdf
 from priors3d.representations import (
-    ImplicitSDF,
-    fit_implicit_sdf,
-    implicit_to_mesh,
-    implicit_to_sdf,
     marching_cubes,
     mesh_to_occupancy,
     mesh_to_sdf,
@@ -23,6 +20,7 @@ from priors3d.representations import (
     sdf_to_tsdf,
     signed_distance,
 )
+from priors3d.train.implicit import fit_implicit_sdf
 
 BOX_CENTER = np.array([0.1, -0.2, 0.3])
 BOX_HALF = np.array([0.30, 0.20, 0.15])

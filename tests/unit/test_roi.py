@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from priors3d.geometry.boxes import box_iou, decode_boxes, encode_boxes
+from priors3d.geometry.boxes import BoxCoder, box_iou, decode_boxes, encode_boxes
 from priors3d.nn import (
     BoxClassifier,
     ProposalTargets,
@@ -16,7 +16,8 @@ from priors3d.nn import (
     roi_pool_3d,
     sample_proposals,
 )
-from priors3d.nn.roi import DELTA_WEIGHTS
+from priors3d.nn.roi import MultiLevelRoIPool, RoIHead
+from priors3d.nn.rpn import Proposals
 
 
 def slow_roi_pool(features, boxes, batch_index, scale, P):
@@ -203,22 +204,66 @@ def test_decode_detections_refines_filters_and_sorts():
     assert labels.tolist() == [1, 0]  # RoIs 2 and 4 overlap (IoU 0.27), both class 0
 
 
-def test_delta_weights_scale_the_loss_and_are_undone_when_decoding():
+def test_box_coder_weights_scale_the_targets_and_are_undone_when_decoding():
     """With weights w the head is trained towards w * d; decoding divides by w and recovers the box."""
-    w = torch.tensor(DELTA_WEIGHTS)
+    coder = BoxCoder((10.0, 10.0, 10.0, 5.0, 5.0, 5.0))
     proposal = torch.tensor([[2.0, 2, 2, 8, 6, 7]])
     gt = torch.tensor([[2.5, 1.5, 2.0, 8.5, 6.5, 8.0]])
     d = encode_boxes(gt, proposal)
-    targets = ProposalTargets(proposal, torch.tensor([1]), torch.tensor([0]), d, torch.ones(1), torch.arange(1))
+    torch.testing.assert_close(coder.encode(gt, proposal), torch.tensor(coder.weights) * d)
+    t = sample_proposals(proposal, gt, torch.tensor([1]), batch_size=1, add_gt=False, num_classes=3, box_coder=coder)
+    torch.testing.assert_close(t.box_targets, coder.encode(gt, proposal))
     deltas = torch.zeros(1, 3, 6)
-    deltas[0, 1] = w * d[0]
+    deltas[0, 1] = coder.encode(gt, proposal)[0]
     logits = torch.tensor([[-5.0, 5.0, -5.0, -5.0]])
-    assert classifier_losses(logits, deltas, targets, delta_weights=DELTA_WEIGHTS)["loss_box"] == 0
-    assert classifier_losses(logits, deltas, targets)["loss_box"] > 0
-    boxes, _, _ = decode_detections(logits, deltas, proposal, (16, 16, 16), delta_weights=DELTA_WEIGHTS)
+    assert classifier_losses(logits, deltas, t)["loss_box"] == 0
+    boxes, _, _ = decode_detections(logits, deltas, proposal, (16, 16, 16), box_coder=coder)
     torch.testing.assert_close(boxes, gt)
-    with pytest.raises(ValueError, match="delta_weights"):
-        decode_detections(logits, deltas, proposal, (16, 16, 16), delta_weights=(1.0, 1.0, 0.0, 1, 1, 1))
+    unscaled, _, _ = decode_detections(logits, deltas, proposal, (16, 16, 16))
+    assert not torch.allclose(unscaled, gt)
+    with pytest.raises(ValueError, match="weights"):
+        BoxCoder((1.0, 1.0, 0.0, 1, 1, 1))
+
+
+def test_multilevel_pool_reads_each_rois_map():
+    torch.manual_seed(0)
+    fine, coarse = torch.randn(2, 3, 16, 16, 16), torch.randn(2, 3, 8, 8, 8)
+    boxes = torch.tensor([[0.0, 0, 0, 8, 8, 8], [4, 4, 4, 16, 12, 14], [2, 2, 2, 6, 6, 6]])
+    batch, levels = torch.tensor([0, 1, 1]), torch.tensor([0, 1, 0])
+    pooler = MultiLevelRoIPool([1.0, 0.5], level_to_map=(0, 1), output_size=2)
+    out = pooler([fine, coarse], boxes, batch, levels)
+    for r, (m, scale) in enumerate([(fine, 1.0), (coarse, 0.5), (fine, 1.0)]):
+        torch.testing.assert_close(out[r:r + 1], roi_pool_3d(m, boxes[r:r + 1], batch[r:r + 1], scale, 2))
+    last_only = MultiLevelRoIPool([1.0, 0.5], level_to_map=(1, 1), output_size=2)([fine, coarse], boxes, batch, levels)
+    torch.testing.assert_close(last_only, roi_pool_3d(coarse, boxes, batch, 0.5, 2))
+    with pytest.raises(ValueError, match="levels"):
+        pooler([fine, coarse], boxes, batch, torch.tensor([0, 2, 0]))
+
+
+def test_roi_head_composes_sampling_pooling_and_the_classifier_losses():
+    torch.manual_seed(0)
+    features = [torch.randn(1, 4, 8, 8, 8), torch.randn(1, 4, 8, 8, 8)]
+    proposals = torch.stack([shifted(GT[0], 1.0), shifted(GT[1], -1.0), torch.tensor([12.0, 0, 16, 20, 8, 24])])
+    props = Proposals(proposals, torch.ones(3), torch.tensor([0, 1, 0]))
+    coder = BoxCoder((10.0, 10.0, 10.0, 5.0, 5.0, 5.0))
+    head = RoIHead(4, 8, spatial_scales=[0.25, 0.25], level_to_map=(0, 1), pooled_size=2, hidden=(16,),
+                   box_coder=coder, batch_size=8, bg_threshold=(0.0, 0.5), level_of_boxes=lambda b: torch.ones(len(b)))
+    losses = head.losses(features, [props], [GT], [LABELS], generator=torch.Generator().manual_seed(3))
+    # the same by hand
+    t = sample_proposals(proposals, GT, LABELS, batch_size=8, bg_threshold=(0.0, 0.5), box_coder=coder,
+                         generator=torch.Generator().manual_seed(3))
+    levels = torch.cat([props.levels, torch.ones(len(GT), dtype=torch.long)])[t.indices]
+    pooled = torch.cat([roi_pool_3d(features[int(l)], t.boxes[r:r + 1], torch.zeros(1, dtype=torch.long), 0.25, 2)
+                        for r, l in enumerate(levels)])
+    expected = classifier_losses(*head.classifier(pooled), t)
+    for k in expected:
+        torch.testing.assert_close(losses[k], expected[k])
+    (boxes, labels, scores), = head.predict(features, [props], (32, 32, 32))
+    logits, deltas = head.classifier(torch.cat([roi_pool_3d(features[int(l)], proposals[r:r + 1],
+                                                            torch.zeros(1, dtype=torch.long), 0.25, 2)
+                                                for r, l in enumerate(props.levels)]))
+    ref = decode_detections(logits, deltas, proposals, (32, 32, 32), box_coder=coder)
+    torch.testing.assert_close(boxes, ref[0])
 
 
 def test_decode_detections_keeps_the_best_object_class_when_background_wins():

@@ -10,8 +10,9 @@ import torch
 from priors3d.data.datasets import (ChunkDataset, detection_sample, geometry_input, load_split, observed_boxes,
                                     split_paths)
 from priors3d.data.prepare import make_chunk
+from priors3d.eval.detection import predicted_instances, scan_instances
 from priors3d.geometry.boxes import boxes_voxels_to_metres
-from priors3d.models.sis import SIS3D, STAGES, SISConfig, anchors_from_boxes
+from priors3d.models.sis import SIS3D, STAGES, Detections, SISConfig, anchors_from_boxes
 from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets, merge_windows
 from priors3d.train import sis as sis_train
 from priors3d.train.checkpoint import load_checkpoint
@@ -279,10 +280,12 @@ def test_train_resume_after_interruption_equals_straight_run(tmp_path, monkeypat
 
 def test_recipe_divides_the_learning_rate_by_ten_for_its_last_steps(tmp_path):
     recipe = sis_train.SISRecipe(steps=(3, 2, 2), lr=1e-3, lr_decay_steps=2)
-    assert [recipe.lr_at(s) for s in range(7)] == [1e-3] * 5 + [1e-4] * 2
-    assert sis_train.SISRecipe(steps=(1, 1, 1), lr_decay_steps=0).lr_at(2) == sis_train.SISRecipe().lr
+    assert [recipe.schedule()(s) for s in range(7)] == [1e-3] * 5 + [1e-4] * 2
+    assert sis_train.SISRecipe(steps=(1, 1, 1), lr_decay_steps=0).schedule()(2) == sis_train.SISRecipe().lr
     with pytest.raises(ValueError, match="lr_decay_steps=-1"):
         sis_train.SISRecipe(lr_decay_steps=-1)
+    with pytest.raises(ValueError, match=r"steps=\[1, 1\] gives 2 stage lengths; this model trains in 3"):
+        sis_train.SISRecipe(steps=(1, 1))
     for decayed, expected in ((0, 1e-3), (1, 1e-4)):  # the optimiser of the last step ran at that rate
         run = sis_train.train_sis(SAMPLE, tmp_path / str(decayed), variant="geo", progress=False,
                                   recipe=sis_train.SISRecipe(steps=(1, 1, 1), batch_size=1, lr_decay_steps=decayed))
@@ -301,10 +304,10 @@ def test_resume_rejects_other_configuration(tmp_path):
 def test_evaluate_sis_on_ground_truth_like_predictions(scans):
     """Predictions equal to the ground truth give AP 1 through the whole evaluation path."""
     sample = detection_sample(scans[0])
-    gt, void = sis_train.scan_instances(sample)
-    det = sis_train.Detections(boxes=sample.boxes, labels=sample.labels, scores=torch.ones(len(sample.boxes)),
-                               masks=torch.stack([sample.instance == g + 1 for g in range(len(sample.boxes))]))
-    pred = sis_train.predicted_instances(sample, det)
+    gt, void = scan_instances(sample)
+    det = Detections(boxes=sample.boxes, labels=sample.labels, scores=torch.ones(len(sample.boxes)),
+                     masks=torch.stack([sample.instance == g + 1 for g in range(len(sample.boxes))]))
+    pred = predicted_instances(sample, det)
     from priors3d.eval.instances import evaluate_instances
 
     ids = sorted(set(gt.classes.tolist()))
@@ -345,3 +348,46 @@ def test_evaluate_variants_writes_tables_and_benchmark_files_that_agree(tmp_path
     np.testing.assert_array_equal(from_files.num_gt, mask.num_gt)
     np.testing.assert_array_equal(from_files.num_pred, mask.num_pred)
     np.testing.assert_allclose(from_files.ap, mask.ap, equal_nan=True)
+
+
+def test_detection_samples_carry_per_instance_complete_masks(scans):
+    scan = scans[0]
+    for kind in ("observed", "amodal"):
+        plain = detection_sample(scan, boxes=kind)
+        assert plain.complete is None
+        sample = detection_sample(scan, boxes=kind, complete_masks=True)
+        assert sample.complete.shape == (len(sample.boxes), *scan.grid.shape) and sample.complete.dtype == torch.bool
+    amodal = detection_sample(scan, boxes="amodal", complete_masks=True)
+    for i in range(scan.num_instances):
+        assert torch.equal(amodal.complete[i], torch.from_numpy(scan.complete_mask(i)))
+    # the other helpers keep the masks: padded with empty voxels, moved, fewer views
+    grown = amodal.padded(tuple(s + 2 for s in scan.grid.shape))
+    assert grown.complete.shape[1:] == grown.geometry.shape[1:] and grown.complete.sum() == amodal.complete.sum()
+    assert torch.equal(amodal.with_views(1).complete, amodal.complete)
+    assert amodal.with_views(1).num_views == 1
+
+
+def test_mask_targets_from_per_instance_masks_equal_the_id_volume(scans):
+    sample = detection_sample(scans[0])
+    masks = torch.stack([sample.instance == g + 1 for g in range(len(sample.boxes))])
+    boxes = sample.boxes + torch.tensor([1.0, -1, 0, 1, 0, -1])
+    matched = torch.arange(len(boxes))
+    from_ids = mask_targets(boxes, sample.boxes, matched, sample.instance)
+    from_masks = mask_targets(boxes, sample.boxes, matched, masks)
+    assert all(torch.equal(a, b) for a, b in zip(from_ids, from_masks))
+    with pytest.raises(ValueError, match="per-instance masks"):
+        mask_targets(boxes, sample.boxes, matched, masks[:1])
+
+
+def test_cli_train_sis_refuses_to_replace_a_trained_model(tmp_path, capsys):
+    from priors3d.cli import main
+
+    args = ["train", "sis", "--data-dir", str(SAMPLE), "--out", str(tmp_path), "--variant", "geo", "--steps",
+            "1,1,1", "--no-progress"]
+    assert main(args) == 0
+    before = (tmp_path / "sis_geo.pt").read_bytes()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "sis_geo.pt") in err and "--resume" in err and "--force" in err
+    assert (tmp_path / "sis_geo.pt").read_bytes() == before
+    assert main(args + ["--resume"]) == 0 and main(args + ["--force"]) == 0

@@ -164,6 +164,9 @@ class DetectionSample:
         semantic: (X, Y, Z) int64 semantic id of the observed surface (0 = no labelled surface).
         depth: (V, H, W) float32 metres; color: (V, H, W, 3) uint8; poses: (V, 4, 4) float64
             camera-to-world; intrinsics: (3, 3) float64 (identity when V = 0).
+        complete: (G, X, Y, Z) bool complete geometry of each object, row g for box g (RevealNet's
+            completion targets; one mask per object, since complete objects overlap where one id volume
+            cannot), or None when not asked for (:func:`detection_sample`'s ``complete_masks``).
     """
 
     name: str
@@ -177,6 +180,7 @@ class DetectionSample:
     color: torch.Tensor
     poses: torch.Tensor
     intrinsics: torch.Tensor
+    complete: torch.Tensor | None = None
 
     @property
     def num_views(self) -> int:
@@ -187,8 +191,7 @@ class DetectionSample:
         if num_views < 0:
             raise ValueError(f"num_views={num_views} must be >= 0")
         n = min(num_views, self.num_views)
-        return DetectionSample(self.name, self.grid, self.geometry, self.boxes, self.labels, self.instance,
-                               self.semantic, self.depth[:n], self.color[:n], self.poses[:n], self.intrinsics)
+        return dataclasses.replace(self, depth=self.depth[:n], color=self.color[:n], poses=self.poses[:n])
 
     def padded(self, shape) -> "DetectionSample":
         """The sample grown to ``shape`` (X', Y', Z') >= its own by adding voxels at the high end of each axis.
@@ -206,13 +209,13 @@ class DetectionSample:
         pad = [0, shape[2] - own[2], 0, shape[1] - own[1], 0, shape[0] - own[0]]
         geometry = torch.cat([F.pad(self.geometry[:1], pad, value=-1.0), F.pad(self.geometry[1:], pad, value=0.0)])
         grid = VoxelGrid(self.grid.origin, self.grid.voxel_size, shape)
+        complete = None if self.complete is None else F.pad(self.complete, pad)
         return dataclasses.replace(self, grid=grid, geometry=geometry, instance=F.pad(self.instance, pad),
-                                   semantic=F.pad(self.semantic, pad))
+                                   semantic=F.pad(self.semantic, pad), complete=complete)
 
     def to(self, device) -> "DetectionSample":
         """The sample with every tensor on ``device``."""
-        moved = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in vars(self).items()}
-        return DetectionSample(**moved)
+        return dataclasses.replace(self, **{k: v.to(device) for k, v in vars(self).items() if torch.is_tensor(v)})
 
 
 def observed_boxes(instance: np.ndarray, count: int) -> np.ndarray:
@@ -237,11 +240,13 @@ def observed_boxes(instance: np.ndarray, count: int) -> np.ndarray:
     return boxes
 
 
-def detection_sample(scan: Scan, num_views: int | None = None, boxes: str = "observed") -> DetectionSample:
+def detection_sample(scan: Scan, num_views: int | None = None, boxes: str = "observed",
+                     complete_masks: bool = False) -> DetectionSample:
     """The :class:`DetectionSample` of a scan or chunk, with its first ``num_views`` frames (None: all).
 
     ``boxes``: "observed" (3D-SIS; objects with no labelled voxel are dropped and the rest renumbered
     1..G in their order) or "amodal" (every object, its complete geometry's box); see the module docstring.
+    ``complete_masks``: also fill ``complete`` with each kept object's complete mask (G, X, Y, Z) bool.
     """
     if not isinstance(scan, Scan):
         raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
@@ -250,6 +255,7 @@ def detection_sample(scan: Scan, num_views: int | None = None, boxes: str = "obs
     n = scan.num_frames if num_views is None else min(int(num_views), scan.num_frames)
     labels = np.array([thing_index(int(c)) for c in scan.instance_classes], dtype=np.int64)
     instance = scan.instance.astype(np.int64)
+    keep = np.ones(len(labels), dtype=bool)
     if boxes == "amodal":
         box_voxels = boxes_metres_to_voxels(scan.boxes.astype(np.float64), scan.grid).reshape(-1, 6)
     else:
@@ -260,6 +266,10 @@ def detection_sample(scan: Scan, num_views: int | None = None, boxes: str = "obs
         instance = renumber[np.clip(instance, 0, len(labels))]
         box_voxels, labels = box_voxels[keep], labels[keep]
     K = scan.intrinsics if scan.intrinsics is not None else np.eye(3)
+    complete = None
+    if complete_masks:
+        rows = [scan.complete_mask(i) for i in np.nonzero(keep)[0]]
+        complete = torch.from_numpy(np.stack(rows) if rows else np.zeros((0, *scan.grid.shape), dtype=bool))
     return DetectionSample(
         name=scan.name,
         grid=scan.grid,
@@ -272,6 +282,7 @@ def detection_sample(scan: Scan, num_views: int | None = None, boxes: str = "obs
         color=torch.from_numpy(np.ascontiguousarray(scan.color[:n])),
         poses=torch.from_numpy(np.ascontiguousarray(scan.poses[:n], dtype=np.float64)),
         intrinsics=torch.as_tensor(K, dtype=torch.float64),
+        complete=complete,
     )
 
 

@@ -25,6 +25,7 @@ from .grid import VoxelGrid
 
 __all__ = [
     "DELTA_LOG_SIZE_CLAMP",
+    "BoxCoder",
     "box_volume",
     "box_iou",
     "box_centers_sizes",
@@ -183,6 +184,39 @@ def decode_boxes(deltas, anchors) -> torch.Tensor:
     centres = d[:, :3] * asz + ac
     sizes = torch.exp(d[:, 3:].clamp(max=DELTA_LOG_SIZE_CLAMP)) * asz
     return boxes_from_centers_sizes(centres, sizes)
+
+
+class BoxCoder:
+    """Eq. 3.1 box coder with a target scale: ``encode`` gives ``weights * d`` for the deltas ``d`` of
+    :func:`encode_boxes`, ``decode`` divides by ``weights`` and applies :func:`decode_boxes`.
+
+    Args:
+        weights: 6 positive scales (dx, dy, dz, dw, dh, dl); None or all ones is the plain Eq. 3.1 coder
+            (the RPN's). The 3D-SIS classifier uses (10, 10, 10, 5, 5, 5), Faster R-CNN's target
+            normalisation in 3D (see ``docs/3d-sis.md``).
+    """
+
+    def __init__(self, weights=None):
+        w = (1.0,) * 6 if weights is None else tuple(float(v) for v in weights)
+        if len(w) != 6 or not all(math.isfinite(v) and v > 0 for v in w):
+            raise ValueError(f"weights={weights!r} must be 6 positive numbers or None")
+        self.weights = w
+
+    def _scale(self, like: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(self.weights, dtype=like.dtype, device=like.device)
+
+    def encode(self, gt, references) -> torch.Tensor:
+        """Targets (N, 6) of boxes ``gt`` (N, 6) relative to ``references`` (N, 6): ``weights * d``."""
+        deltas = encode_boxes(gt, references)
+        return deltas if self.weights == (1.0,) * 6 else deltas * self._scale(deltas)
+
+    def decode(self, deltas, references) -> torch.Tensor:
+        """Boxes (N, 6) from predicted ``deltas`` (N, 6) (in encoded, scaled units) on ``references`` (N, 6)."""
+        d = _as_boxes(deltas, "deltas")
+        return decode_boxes(d if self.weights == (1.0,) * 6 else d / self._scale(d), references)
+
+    def __repr__(self) -> str:
+        return f"BoxCoder(weights={self.weights})"
 
 
 def _grid_affine(boxes, grid: VoxelGrid, name: str):

@@ -85,13 +85,13 @@ from torch.nn import functional as F
 
 from ..classes import NUM_THINGS
 from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample
-from ..geometry.boxes import box_iou
+from ..geometry.boxes import BoxCoder, box_iou
 from ..nn.anchors import kmeans_anchor_sizes, split_anchor_sizes
 from ..nn.backprojection import backproject_features
 from ..nn.blocks import Bottleneck3d, conv_relu
 from ..nn.mask import MaskBackbone, box_mask_logits, mask_targets
-from ..nn.roi import (DELTA_WEIGHTS, BoxClassifier, ProposalTargets, classifier_losses, decode_detections,
-                      roi_pool_3d, sample_proposals)
+from ..nn.matching import IGNORE, POSITIVE, Matcher
+from ..nn.roi import RoIHead
 from ..nn.rpn import RegionProposalNetwork
 
 __all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "STAGES"]
@@ -135,7 +135,7 @@ class SISConfig:
     cls_batch: int = 64
     cls_fg_threshold: float = 0.5
     cls_bg_threshold: tuple = (0.0, 0.5)
-    classifier_delta_weights: tuple = DELTA_WEIGHTS
+    classifier_delta_weights: tuple = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
     detection_nms: float = 0.3
     # masks (Section 3.5.4)
     mask_batch: int = 16
@@ -249,8 +249,14 @@ class SIS3D(nn.Module):
             batch_size_per_scan=config.rpn_batch, balance_boxes=config.rpn_balance_boxes,
             nms_train=config.rpn_nms_train, nms_test=config.rpn_nms_test,
             post_nms_train=config.rpn_post_nms_train, post_nms_test=config.rpn_post_nms_test)
-        self.classifier = BoxClassifier(w, pooled_size=4, num_classes=config.num_classes,
-                                        hidden=tuple(config.classifier_hidden))
+        # Every RoI pools from the last feature map, as Table 3.8's cls_1 reads the end of the backbone.
+        self.roi_head = RoIHead(
+            w, config.num_classes, spatial_scales=[1.0 / config.stride] * 2, level_to_map=(1, 1), pooled_size=4,
+            hidden=tuple(config.classifier_hidden), box_coder=BoxCoder(config.classifier_delta_weights),
+            batch_size=config.cls_batch, fg_threshold=config.cls_fg_threshold,
+            bg_threshold=tuple(config.cls_bg_threshold), score_threshold=config.score_threshold,
+            nms=config.detection_nms, level_of_boxes=self.rpn.anchor_generator.assign_level)
+        self.mask_matcher = Matcher([config.mask_iou], [IGNORE, POSITIVE])
         self.mask_backbone = MaskBackbone(GEOMETRY_CHANNELS, config.color_channels if config.use_color else 0,
                                           config.num_classes, config.mask_branch_width, config.mask_width)
 
@@ -306,15 +312,8 @@ class SIS3D(nn.Module):
         proposals, losses = self.rpn(features, shape, [s.boxes for s in samples], generator=generator)
         if stage == "rpn":
             return losses
-        targets = [sample_proposals(p.boxes, s.boxes, s.labels, batch_size=cfg.cls_batch,
-                                    fg_threshold=cfg.cls_fg_threshold, bg_threshold=tuple(cfg.cls_bg_threshold),
-                                    generator=generator) for p, s in zip(proposals, samples)]
-        merged = ProposalTargets(**{f.name: torch.cat([getattr(t, f.name) for t in targets])
-                                    for f in dataclasses.fields(ProposalTargets)})
-        batch_index = torch.cat([torch.full((len(t),), b, dtype=torch.long) for b, t in enumerate(targets)])
-        pooled = roi_pool_3d(features[-1], merged.boxes, batch_index, spatial_scale=1.0 / cfg.stride)
-        logits, deltas = self.classifier(pooled)
-        losses.update(classifier_losses(logits, deltas, merged, delta_weights=cfg.classifier_delta_weights))
+        losses.update(self.roi_head.losses(features, proposals, [s.boxes for s in samples],
+                                           [s.labels for s in samples], generator=generator))
         if stage == "mask":
             terms = [self._mask_loss(s, c, p.boxes, generator)
                      for s, c, p in zip(samples, colors, proposals)]
@@ -334,9 +333,8 @@ class SIS3D(nn.Module):
         if len(gt) == 0:
             return sample.geometry.new_zeros(())
         candidates = torch.cat([proposal_boxes.detach(), gt])
-        iou = box_iou(candidates, gt)
-        best, matched = iou.max(dim=1)
-        keep = torch.nonzero(best >= cfg.mask_iou).flatten()
+        matched, labels = self.mask_matcher(box_iou(gt, candidates))
+        keep = torch.nonzero(labels == POSITIVE).flatten()
         if len(keep) > cfg.mask_batch:
             keep = keep[torch.randperm(len(keep), generator=generator)[:cfg.mask_batch]]
         boxes, matched = candidates[keep], matched[keep]
@@ -366,13 +364,7 @@ class SIS3D(nn.Module):
             features = self.backbone(geometry, None if color is None else color[None])
             shape = tuple(sample.geometry.shape[1:])
             proposals, _ = self.rpn(features, shape)
-            props = proposals[0]
-            pooled = roi_pool_3d(features[-1], props.boxes, torch.zeros(len(props.boxes), dtype=torch.long),
-                                 spatial_scale=1.0 / cfg.stride)
-            logits, deltas = self.classifier(pooled)
-            boxes, labels, scores = decode_detections(logits, deltas, props.boxes, shape,
-                                                      score_threshold=cfg.score_threshold, nms=cfg.detection_nms,
-                                                      delta_weights=cfg.classifier_delta_weights)
+            boxes, labels, scores = self.roi_head.predict(features, proposals, shape)[0]
             masks = None
             if with_masks:
                 masks = torch.zeros((len(boxes),) + shape, dtype=torch.bool, device=geometry.device)

@@ -5,6 +5,8 @@ from .backprojection import BackProjection, backproject_features, backproject_fe
 from .matching import Matcher, random_subset, sample_labels
 from .roi import (
     BoxClassifier,
+    MultiLevelRoIPool,
+    RoIHead,
     ProposalTargets,
     classifier_losses,
     decode_detections,
@@ -26,6 +28,8 @@ __all__ = [
     "random_subset",
     "sample_labels",
     "BoxClassifier",
+    "MultiLevelRoIPool",
+    "RoIHead",
     "ProposalTargets",
     "classifier_losses",
     "decode_detections",

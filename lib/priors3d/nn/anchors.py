@@ -16,7 +16,7 @@ from torch import nn
 
 from ..geometry.boxes import box_iou, boxes_from_centers_sizes
 
-__all__ = ["shape_iou", "kmeans_anchor_sizes", "anchor_coverage", "split_anchor_sizes", "AnchorGenerator"]
+__all__ = ["shape_iou", "kmeans_anchor_sizes", "anchor_coverage", "SPLIT_RULES", "split_anchor_sizes", "AnchorGenerator"]
 
 
 def _as_sizes(sizes, name: str) -> np.ndarray:
@@ -112,28 +112,44 @@ def anchor_coverage(sizes, anchors) -> float:
     return float(shape_iou(sizes, anchors).max(dim=1).values.mean())
 
 
-def split_anchor_sizes(anchor_sizes, voxel_size: float, small_volume_m3: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Split anchor sizes (k, 3) in voxels into (small (k_s, 3), large (k_l, 3)), Section 3.5.2.
+#: Rules of :func:`split_anchor_sizes`: "volume" (Section 3.5.2's text: small below 1 m^3) and "axis"
+#: (large when any side exceeds 1.125 m, Chapter 4's rule, which is what separates Table 3.7's two sets).
+SPLIT_RULES = ("volume", "axis")
 
-    Small anchors have a volume below ``small_volume_m3`` (1 m^3 in 3D-SIS) at ``voxel_size``
-    metres per voxel; they go to the feature map with the smaller receptive field. Both levels
-    must be non-empty, so when every anchor falls on one side the one nearest the threshold (the
-    largest of all-small, the smallest of all-large) moves to the other level; this needs k >= 2.
-    Each output keeps the input order.
+
+def split_anchor_sizes(anchor_sizes, voxel_size: float, small_volume_m3: float = 1.0, *, rule: str = "volume",
+                       large_axis_m: float = 1.125) -> tuple[np.ndarray, np.ndarray]:
+    """Split anchor sizes (k, 3) in voxels into (small (k_s, 3), large (k_l, 3)) at ``voxel_size`` metres.
+
+    ``rule="volume"`` (3D-SIS, Section 3.5.2): small anchors have a volume below ``small_volume_m3``
+    (1 m^3). ``rule="axis"`` (RevealNet, Section 4.4.2): an anchor is large when any side exceeds
+    ``large_axis_m`` (1.125 m); lesson 05 shows that this, not the volume, separates Table 3.7's sets.
+    Small anchors go to the feature map with the smaller receptive field. Both levels must be
+    non-empty, so when every anchor falls on one side the one nearest the threshold (the largest of
+    all-small, the smallest of all-large, by the rule's measure) moves to the other level; this needs
+    k >= 2. Each output keeps the input order.
     """
     sizes = _as_sizes(anchor_sizes, "anchor_sizes")
+    if rule not in SPLIT_RULES:
+        raise ValueError(f"rule={rule!r}; expected one of {SPLIT_RULES}")
     if not (np.isfinite(voxel_size) and voxel_size > 0):
         raise ValueError(f"voxel_size={voxel_size!r} must be a positive number of metres")
     if not small_volume_m3 > 0:
         raise ValueError(f"small_volume_m3={small_volume_m3!r} must be positive")
+    if not large_axis_m > 0:
+        raise ValueError(f"large_axis_m={large_axis_m!r} must be positive (metres)")
     if len(sizes) < 2:
         raise ValueError(f"anchor_sizes needs at least 2 anchors to fill two levels, got {len(sizes)}")
-    volume = sizes.prod(axis=1) * voxel_size**3
-    small = volume < small_volume_m3
+    if rule == "volume":
+        measure = sizes.prod(axis=1) * voxel_size**3
+        small = measure < small_volume_m3
+    else:
+        measure = sizes.max(axis=1) * voxel_size
+        small = measure <= large_axis_m
     if small.all():
-        small[volume.argmax()] = False
+        small[measure.argmax()] = False
     elif not small.any():
-        small[volume.argmin()] = True
+        small[measure.argmin()] = True
     return sizes[small], sizes[~small]
 
 

@@ -156,16 +156,22 @@ def box_mask_logits(backbone: MaskBackbone, geometry, color, boxes, classes) -> 
 def mask_targets(boxes, gt_boxes, matched_gt, instance) -> list[torch.Tensor]:
     """Binary mask targets for boxes matched to ground truth (Section 3.5.4).
 
-    The target of a box matched to object g is object g's voxels (``instance == g + 1``) inside both the
-    box's window and the ground-truth box's window (the overlap of the two boxes), over the box's window.
+    The target of a box matched to object g is object g's voxels inside both the box's window and the
+    ground-truth box's window (the overlap of the two boxes), over the box's window.
 
     Args:
-        boxes: (R, 6) voxel-unit boxes; gt_boxes: (G, 6); matched_gt: (R,) long index into gt_boxes (>= 0);
-        instance: (X, Y, Z) long instance ids, object g = id g + 1.
+        boxes: (R, 6) voxel-unit boxes; gt_boxes: (G, 6); matched_gt: (R,) long index into gt_boxes (>= 0).
+        instance: either an (X, Y, Z) long instance-id volume (object g = id g + 1; 3D-SIS's observed
+            surface), or (G, X, Y, Z) bool per-instance masks, row g for object g (RevealNet's complete
+            objects, which overlap and so cannot share one id volume).
     Returns:
         R float32 tensors of the shapes of the boxes' windows (as :func:`box_mask_logits`).
     """
-    shape = instance.shape
+    per_instance = instance.ndim == 4
+    if instance.ndim not in (3, 4) or (per_instance and instance.shape[0] != len(gt_boxes)):
+        raise ValueError(f"instance must be an (X, Y, Z) id volume or ({len(gt_boxes)}, X, Y, Z) per-instance masks, "
+                         f"got shape {tuple(instance.shape)}")
+    shape = instance.shape[-3:]
     targets = []
     for box, g in zip(boxes, matched_gt):
         lo, hi = box_window(box, shape)
@@ -175,7 +181,8 @@ def mask_targets(boxes, gt_boxes, matched_gt, instance) -> list[torch.Tensor]:
         ilo = tuple(max(a, b) for a, b in zip(lo, glo))
         ihi = tuple(min(a, b) for a, b in zip(hi, ghi))
         if all(h > l for l, h in zip(ilo, ihi)):
-            region = instance[tuple(slice(l, h) for l, h in zip(ilo, ihi))] == int(g) + 1
+            window = tuple(slice(l, h) for l, h in zip(ilo, ihi))
+            region = instance[int(g)][window] if per_instance else instance[window] == int(g) + 1
             target[tuple(slice(l - o, h - o) for l, h, o in zip(ilo, ihi, lo))] = region.float()
         targets.append(target)
     return targets

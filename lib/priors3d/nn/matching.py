@@ -1,8 +1,9 @@
-"""Anchor association (IoU thresholds -> labels) and balanced sampling (Sections 3.5.3 and 3.6).
+"""IoU association (thresholds -> labels) and balanced sampling (Sections 3.5.3 and 3.6).
 
-:class:`Matcher` turns an IoU matrix between ground-truth boxes and anchors into per-anchor labels
-(1 positive, 0 negative, -1 ignored); :func:`sample_labels` draws the balanced mini-batch of anchors
-the RPN loss is computed on. Both are used by :class:`~priors3d.nn.rpn.RegionProposalNetwork`.
+:class:`Matcher` turns an IoU matrix between ground-truth boxes and candidates (anchors, proposals) into
+per-candidate labels (1 positive, 0 negative, -1 ignored); :func:`sample_labels` draws a balanced
+mini-batch from them. The RPN (:class:`~priors3d.nn.rpn.RegionProposalNetwork`), the classifier's RoI
+sampler (:func:`~priors3d.nn.roi.sample_proposals`) and the mask RoIs of 3D-SIS all use both.
 """
 
 from __future__ import annotations
@@ -15,62 +16,74 @@ POSITIVE, NEGATIVE, IGNORE = 1, 0, -1
 
 
 class Matcher:
-    """Label anchors by their best IoU with the ground truth (Section 3.5.3, reference 1.6).
+    """Label each column of an IoU matrix by its best IoU, in intervals cut at ``thresholds``.
+
+    ``thresholds`` t_1 <= ... <= t_n cut [0, 1] into n + 1 intervals [-inf, t_1), [t_1, t_2), ...,
+    [t_n, inf), and ``labels`` (n + 1 values, each 1 positive, 0 negative or -1 ignored) names them. An
+    IoU equal to a threshold falls into the interval above it. The one piece behind every IoU -> label
+    step of the detectors:
+
+    - 3D-RPN anchors (Section 3.5.3): ``Matcher([0.15, 0.35], [NEGATIVE, IGNORE, POSITIVE])``, negative
+      below 0.15 and positive from 0.35 (the dissertation writes "IoU > 0.35"; the reference code
+      compares with >=);
+    - classifier RoIs (Section 3.6): ``Matcher([lo, hi, fg], [IGNORE, NEGATIVE, IGNORE, POSITIVE])``,
+      background in [lo, hi) and foreground from ``fg``;
+    - mask RoIs: ``Matcher([0.5], [IGNORE, POSITIVE])``.
 
     Args:
-        positive_threshold: an anchor whose best IoU is >= this is positive (0.35 in 3D-SIS; the
-            dissertation writes "IoU > 0.35", the reference code compares with >=).
-        negative_threshold: an anchor whose best IoU is < this is negative (0.15); anchors in
-            between are ignored.
-        allow_low_quality: also make positive, for each ground-truth box, the anchor(s) with its
-            highest IoU (the Faster R-CNN rule, commented out in the 3D-SIS code), so that every box
-            with some overlap gets at least one positive. Off by default, as in 3D-SIS.
+        thresholds: non-decreasing IoU values in [0, 1].
+        labels: len(thresholds) + 1 values from {POSITIVE, NEGATIVE, IGNORE}.
+        allow_low_quality: also make positive, for each ground-truth box, the column(s) with its highest
+            IoU (the Faster R-CNN rule, commented out in the 3D-SIS code), so that every box with some
+            overlap gets at least one positive. Off by default, as in 3D-SIS.
     """
 
-    def __init__(self, positive_threshold: float = 0.35, negative_threshold: float = 0.15, allow_low_quality: bool = False):
-        if not 0.0 <= negative_threshold <= positive_threshold <= 1.0:
-            raise ValueError(
-                f"thresholds must satisfy 0 <= negative_threshold <= positive_threshold <= 1, "
-                f"got negative_threshold={negative_threshold!r}, positive_threshold={positive_threshold!r}"
-            )
-        self.positive_threshold = float(positive_threshold)
-        self.negative_threshold = float(negative_threshold)
+    def __init__(self, thresholds, labels, allow_low_quality: bool = False):
+        thresholds = [float(t) for t in thresholds]
+        labels = [int(v) for v in labels]
+        if any(not 0.0 <= t <= 1.0 for t in thresholds) or thresholds != sorted(thresholds):
+            raise ValueError(f"thresholds={thresholds!r} must be non-decreasing IoU values in [0, 1]")
+        if len(labels) != len(thresholds) + 1 or any(v not in (POSITIVE, NEGATIVE, IGNORE) for v in labels):
+            raise ValueError(f"labels={labels!r} must hold len(thresholds) + 1 = {len(thresholds) + 1} values from "
+                             f"{{{POSITIVE} positive, {NEGATIVE} negative, {IGNORE} ignored}}")
+        self.thresholds, self.labels = thresholds, labels
         self.allow_low_quality = bool(allow_low_quality)
 
     def __call__(self, iou: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Match anchors to ground truth.
+        """Match columns (anchors, proposals) to rows (ground-truth boxes).
 
         Args:
-            iou: (G, N) IoU of G ground-truth boxes with N anchors.
+            iou: (G, N) IoU of G ground-truth boxes with N candidates.
 
         Returns:
-            matched_gt: (N,) int64, the index of each anchor's highest-IoU ground-truth box
-                (meaningful where the label is positive); all -1 when G == 0.
-            labels: (N,) int8, 1 positive, 0 negative, -1 ignored. G == 0 gives all negative.
+            matched_gt: (N,) int64, the index of each column's highest-IoU ground-truth box (the first
+                on ties); all -1 when G == 0.
+            labels: (N,) int8, the label of the interval of the column's best IoU; G == 0 counts as IoU 0.
         """
         if not isinstance(iou, torch.Tensor) or iou.ndim != 2:
             raise ValueError(f"iou must be a (G, N) tensor, got {getattr(iou, 'shape', type(iou).__name__)}")
-        num_gt, num_anchors = iou.shape
+        num_gt, num_candidates = iou.shape
         if num_gt == 0:
-            return (
-                torch.full((num_anchors,), -1, dtype=torch.long, device=iou.device),
-                torch.full((num_anchors,), NEGATIVE, dtype=torch.int8, device=iou.device),
-            )
-        best_iou, matched_gt = iou.max(dim=0)
-        labels = torch.full((num_anchors,), IGNORE, dtype=torch.int8, device=iou.device)
-        labels[best_iou < self.negative_threshold] = NEGATIVE
-        labels[best_iou >= self.positive_threshold] = POSITIVE
-        if self.allow_low_quality and num_anchors > 0:
+            best_iou = iou.new_zeros(num_candidates)
+            matched_gt = torch.full((num_candidates,), -1, dtype=torch.long, device=iou.device)
+        else:
+            best_iou, matched_gt = iou.max(dim=0)
+        labels = self.label(best_iou)
+        if self.allow_low_quality and num_gt > 0 and num_candidates > 0:
             per_gt_best = iou.max(dim=1, keepdim=True).values
             is_best = (iou == per_gt_best) & (per_gt_best > 0)
             labels[is_best.any(dim=0)] = POSITIVE
         return matched_gt, labels
 
+    def label(self, best_iou: torch.Tensor) -> torch.Tensor:
+        """(N,) best IoUs -> (N,) int8 labels of their intervals."""
+        bounds = torch.tensor(self.thresholds, dtype=best_iou.dtype, device=best_iou.device)
+        interval = torch.bucketize(best_iou, bounds, right=True)
+        return torch.tensor(self.labels, dtype=torch.int8, device=best_iou.device)[interval]
+
     def __repr__(self) -> str:
-        return (
-            f"Matcher(positive_threshold={self.positive_threshold}, negative_threshold={self.negative_threshold}, "
-            f"allow_low_quality={self.allow_low_quality})"
-        )
+        return (f"Matcher(thresholds={self.thresholds}, labels={self.labels}, "
+                f"allow_low_quality={self.allow_low_quality})")
 
 
 def random_subset(

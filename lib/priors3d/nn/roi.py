@@ -1,9 +1,15 @@
-"""3D RoI pooling, proposal targets and the box classifier of 3D-SIS (Sections 3.5.3 and 3.6).
+"""The RoI head of the detectors (Sections 3.5.3, 3.6; Table 3.8 cls_*, Table 4.11's classification MLP).
 
-:func:`roi_pool_3d` max-pools each proposal's crop of a feature map to P x P x P cells;
-:func:`sample_proposals` labels proposals against the ground truth and draws the classifier's
-mini-batch; :class:`BoxClassifier` (Table 3.8, cls_*) scores classes and regresses class-specific
-Eq. 3.1 deltas; :func:`classifier_losses` and :func:`decode_detections` train and read it out.
+Small single-purpose pieces, composed by :class:`RoIHead`:
+
+- :func:`sample_proposals` labels proposals against the ground truth with a
+  :class:`~priors3d.nn.matching.Matcher` and draws the classifier's mini-batch, with
+  :class:`~priors3d.geometry.boxes.BoxCoder` targets;
+- :func:`roi_pool_3d` max-pools each RoI's crop of one feature map to P x P x P cells, and
+  :class:`MultiLevelRoIPool` pools each RoI from the map of its anchor level (3D-SIS pools every RoI from
+  its last map; RevealNet pools small anchors' RoIs from F2 and large ones' from F3);
+- :class:`BoxClassifier` scores classes and regresses class-specific Eq. 3.1 deltas;
+- :func:`classifier_losses` and :func:`decode_detections` train it and read it out.
 
 Class labels: thing indices 0..K-1 (:mod:`priors3d.classes`, K = 8 by default) and **background
 = K**, the last logit (detectron2's convention), so a thing index is also its logit and its row of
@@ -13,7 +19,7 @@ class-specific deltas.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Sequence
 
 import torch
@@ -21,37 +27,20 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..classes import NUM_THINGS
-from ..geometry.boxes import box_iou, clip_boxes, decode_boxes, encode_boxes, nms_3d
-from .matching import random_subset
+from ..geometry.boxes import BoxCoder, box_iou, clip_boxes, nms_3d
+from ..validation import check_int
+from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, random_subset
 
 __all__ = [
-    "DELTA_WEIGHTS",
     "roi_pool_3d",
+    "MultiLevelRoIPool",
     "ProposalTargets",
     "sample_proposals",
     "BoxClassifier",
     "classifier_losses",
     "decode_detections",
+    "RoIHead",
 ]
-
-
-#: Scale of the classifier's box deltas, (x, y, z, w, h, l) (Faster R-CNN's (10, 10, 5, 5) in 3D): the
-#: network predicts ``weights * d`` for the Eq. 3.1 deltas ``d`` of a proposal. A proposal with IoU >= 0.5
-#: is off by deltas of about 0.1, where a smooth L1 with beta 1 is quadratic and its gradient tiny; scaled,
-#: the errors are about 1 and the refinement learns within our short schedule. The reference uses none.
-#: Measured (compact dataset, geo, 300 RPN steps then 175 classifier steps, validation detection
-#: mAP@0.5): 0.05 unscaled, 0.12 scaled.
-DELTA_WEIGHTS = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
-
-
-def _delta_weights(delta_weights, like: torch.Tensor) -> torch.Tensor:
-    """(6,) tensor of ``delta_weights`` (None: ones) on ``like``'s device and dtype."""
-    if delta_weights is None:
-        return like.new_ones(6)
-    w = torch.as_tensor(delta_weights, dtype=like.dtype, device=like.device)
-    if w.shape != (6,) or not bool((w > 0).all()):
-        raise ValueError(f"delta_weights={delta_weights!r} must be 6 positive numbers or None")
-    return w
 
 
 def _check_boxes(boxes, name: str) -> torch.Tensor:
@@ -118,7 +107,8 @@ class ProposalTargets:
         boxes: (S, 6) RoIs in input voxels (proposals, and ground-truth boxes when added).
         labels: (S,) int64 thing index 0..K-1, or K for background.
         matched_gt: (S,) int64 index of the matched ground-truth box, -1 for background.
-        box_targets: (S, 6) Eq. 3.1 deltas of the matched box relative to the RoI; zeros for background.
+        box_targets: (S, 6) the box coder's targets (Eq. 3.1 deltas times its weights) of the matched box
+            relative to the RoI; zeros for background.
         ious: (S,) best IoU of each RoI with the ground truth.
         indices: (S,) int64 index of each RoI among the candidates ``cat([proposals, gt_boxes])``
             (gt appended only when ``add_gt``), to gather other per-candidate data such as levels.
@@ -134,6 +124,11 @@ class ProposalTargets:
     def __len__(self) -> int:
         return self.boxes.shape[0]
 
+    @staticmethod
+    def cat(parts: Sequence["ProposalTargets"]) -> "ProposalTargets":
+        """The targets of several scans as one batch (fields concatenated in order)."""
+        return ProposalTargets(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(ProposalTargets)})
+
 
 def sample_proposals(
     proposals: torch.Tensor,
@@ -147,6 +142,7 @@ def sample_proposals(
     generator: torch.Generator | None = None,
     *,
     num_classes: int = NUM_THINGS,
+    box_coder: BoxCoder | None = None,
 ) -> ProposalTargets:
     """Label proposals and draw the classifier's mini-batch (Section 3.6: 16 per scan; reference 1.8).
 
@@ -159,10 +155,12 @@ def sample_proposals(
             :class:`~priors3d.models.sis.SISConfig` uses (0.0, 0.5)).
         add_gt: append the ground-truth boxes to the candidates (the reference's USE_GT).
         generator: CPU ``torch.Generator`` (None: torch's global RNG). num_classes: K (background = K).
+        box_coder: encodes the box targets (None: plain Eq. 3.1 deltas).
 
+    The labels come from ``Matcher([lo, hi, fg_threshold], [IGNORE, NEGATIVE, IGNORE, POSITIVE])``.
     Foreground is drawn without replacement, background fills the rest, with replacement when too
     few. As in the reference, when there is no background the whole batch is foreground (with
-    replacement if needed), and the reverse. G == 0 makes every candidate background. With no
+    replacement if needed), and the reverse. G == 0 makes every candidate background (IoU 0). With no
     candidate in either range the result is empty (S = 0).
     """
     _check_boxes(proposals, "proposals")
@@ -173,8 +171,7 @@ def sample_proposals(
         )
     if gt_labels.numel() and not bool(((gt_labels >= 0) & (gt_labels < num_classes)).all()):
         raise ValueError(f"gt_labels must be thing indices in [0, {num_classes}), got {gt_labels.tolist()}")
-    if int(batch_size) != batch_size or batch_size < 1:
-        raise ValueError(f"batch_size={batch_size!r} must be a positive integer")
+    check_int("batch_size", batch_size, 1)
     if not 0.0 <= fg_fraction <= 1.0:
         raise ValueError(f"fg_fraction={fg_fraction!r} must lie in [0, 1]")
     lo, hi = bg_threshold
@@ -182,16 +179,15 @@ def sample_proposals(
         raise ValueError(
             f"bg_threshold={bg_threshold!r} must be (lo, hi) with 0 <= lo <= hi <= fg_threshold={fg_threshold!r} <= 1"
         )
+    coder = box_coder or BoxCoder()
     gt_boxes = gt_boxes.to(proposals)
     gt_labels = gt_labels.to(device=proposals.device, dtype=torch.long)
     candidates = torch.cat([proposals, gt_boxes]) if add_gt else proposals
-    if gt_boxes.shape[0] > 0:
-        best_iou, best_gt = box_iou(candidates, gt_boxes).max(dim=1)
-    else:
-        best_iou = candidates.new_zeros(candidates.shape[0])
-        best_gt = torch.full((candidates.shape[0],), -1, dtype=torch.long, device=candidates.device)
-    fg = torch.nonzero((best_iou >= fg_threshold) & (best_gt >= 0)).flatten()
-    bg = torch.nonzero((best_iou >= lo) & (best_iou < hi)).flatten()
+    iou = box_iou(gt_boxes, candidates)
+    best_gt, labels = Matcher([lo, hi, fg_threshold], [IGNORE, NEGATIVE, IGNORE, POSITIVE])(iou)
+    best_iou = iou.max(dim=0).values if gt_boxes.shape[0] > 0 else candidates.new_zeros(candidates.shape[0])
+    fg = torch.nonzero(labels == POSITIVE).flatten()
+    bg = torch.nonzero(labels == NEGATIVE).flatten()
 
     if fg.numel() and bg.numel():
         num_fg = min(fg.numel(), int(round(batch_size * fg_fraction)))
@@ -204,12 +200,12 @@ def sample_proposals(
         bg = random_subset(bg, int(batch_size), generator, replace=bg.numel() < batch_size)
 
     indices = torch.cat([fg, bg])
-    labels = torch.cat([gt_labels[best_gt[fg]], torch.full_like(bg, int(num_classes))])
+    sampled_labels = torch.cat([gt_labels[best_gt[fg]], torch.full_like(bg, int(num_classes))])
     matched = torch.cat([best_gt[fg], torch.full_like(bg, -1)])
     box_targets = candidates.new_zeros((indices.numel(), 6))
     if fg.numel():
-        box_targets[: fg.numel()] = encode_boxes(gt_boxes[best_gt[fg]], candidates[fg])
-    return ProposalTargets(candidates[indices], labels, matched, box_targets, best_iou[indices], indices)
+        box_targets[: fg.numel()] = coder.encode(gt_boxes[best_gt[fg]], candidates[fg])
+    return ProposalTargets(candidates[indices], sampled_labels, matched, box_targets, best_iou[indices], indices)
 
 
 class BoxClassifier(nn.Module):
@@ -262,7 +258,6 @@ def classifier_losses(
     targets: ProposalTargets,
     class_weights: torch.Tensor | None = None,
     beta: float = 1.0,
-    delta_weights: Sequence[float] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Classifier losses (Section 3.5.3; reference 1.14).
 
@@ -271,8 +266,6 @@ def classifier_losses(
         class_weights: optional (K + 1,) cross-entropy weights (the reference weights classes;
             torch then normalises by the summed weights of the targets).
         beta: smooth L1 switch point (1.0, the reference's sigma = 1).
-        delta_weights: optional (6,) scale of the predicted deltas (:data:`DELTA_WEIGHTS`): the loss
-            compares ``deltas`` with ``delta_weights * box_targets``. None: unscaled, as the reference.
 
     Returns:
         ``loss_cls``: cross-entropy over the S RoIs; ``loss_box``: smooth L1 between the
@@ -291,8 +284,7 @@ def classifier_losses(
     loss_cls = F.cross_entropy(logits, targets.labels, weight=class_weights)
     fg = torch.nonzero(targets.labels < num_classes).flatten()
     predicted = deltas[fg, targets.labels[fg]]
-    target = targets.box_targets[fg] * _delta_weights(delta_weights, predicted)
-    loss_box = F.smooth_l1_loss(predicted, target, beta=beta, reduction="sum") / num
+    loss_box = F.smooth_l1_loss(predicted, targets.box_targets[fg], beta=beta, reduction="sum") / num
     return {"loss_cls": loss_cls, "loss_box": loss_box}
 
 
@@ -304,7 +296,7 @@ def decode_detections(
     volume_shape: Sequence[int],
     score_threshold: float = 0.05,
     nms: float | None = None,
-    delta_weights: Sequence[float] | None = None,
+    box_coder: BoxCoder | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Classified, refined boxes from the classifier outputs of one scan's R RoIs.
 
@@ -312,13 +304,12 @@ def decode_detections(
     class's softmax probability over all K + 1 as its score, so an RoI whose background probability is
     highest still yields a low-scoring detection: average precision ranks every hypothesis, and a
     proposal on a half-seen object often has background as its single most probable label. The box is
-    the RoI refined with that class's deltas (:func:`~priors3d.geometry.boxes.decode_boxes`),
+    the RoI refined with that class's deltas (``box_coder.decode``, the coder the classifier was trained
+    with; None: plain Eq. 3.1),
     clipped to ``volume_shape`` (X, Y, Z), and dropped when degenerate (rounded min >= rounded max on
     an axis, as the reference) or when its score is below ``score_threshold`` (0.05 keeps the
     low-confidence detections that average precision needs; the reference keeps > 0.5).
     ``nms``: optional per-class IoU threshold; None (default) applies none, as the reference.
-    ``delta_weights``: the scale the classifier was trained with (see :func:`classifier_losses`); the
-    deltas are divided by it before decoding. None: unscaled.
 
     Args:
         logits: (R, K + 1); deltas: (R, K, 6); proposals: (R, 6) RoIs in input voxels.
@@ -339,8 +330,8 @@ def decode_detections(
     num_classes = deltas.shape[1]
     scores, labels = logits.softmax(dim=1)[:, :num_classes].max(dim=1)
     keep = torch.nonzero(scores >= score_threshold).flatten()
-    chosen = deltas[keep, labels[keep]] / _delta_weights(delta_weights, deltas)
-    boxes = clip_boxes(decode_boxes(chosen, proposals[keep]), volume_shape)
+    coder = box_coder or BoxCoder()
+    boxes = clip_boxes(coder.decode(deltas[keep, labels[keep]], proposals[keep]), volume_shape)
     rounded = torch.round(boxes)
     solid = (rounded[:, :3] < rounded[:, 3:]).all(dim=1)
     boxes, labels, scores = boxes[solid], labels[keep][solid], scores[keep][solid]
@@ -351,3 +342,130 @@ def decode_detections(
         boxes, labels, scores = boxes[selected], labels[selected], scores[selected]
     order = torch.argsort(scores, descending=True, stable=True)
     return boxes[order], labels[order], scores[order]
+
+
+class MultiLevelRoIPool(nn.Module):
+    """:func:`roi_pool_3d` over several feature maps: each RoI is pooled from the map of its level.
+
+    Args:
+        spatial_scales: feature cells per input voxel of each feature map (1 / stride).
+        level_to_map: for each anchor level, the index of the feature map its RoIs pool from; 3D-SIS
+            pools both levels from its last map (``(1, 1)``), RevealNet small from F2 and large from F3.
+        output_size: P, cells per axis.
+
+    forward: features (one (B, C, x_m, y_m, z_m) tensor per map, one C), boxes (R, 6) input voxels,
+    batch_index (R,) int64, levels (R,) int64 anchor level -> (R, C, P, P, P), RoIs in input order.
+    """
+
+    def __init__(self, spatial_scales: Sequence[float], level_to_map: Sequence[int], output_size: int = 4):
+        super().__init__()
+        self.spatial_scales = [float(v) for v in spatial_scales]
+        self.level_to_map = [int(m) for m in level_to_map]
+        if any(not (math.isfinite(v) and v > 0) for v in self.spatial_scales):
+            raise ValueError(f"spatial_scales={spatial_scales!r} must be positive numbers")
+        if not self.level_to_map or any(not 0 <= m < len(self.spatial_scales) for m in self.level_to_map):
+            raise ValueError(f"level_to_map={level_to_map!r} must name feature maps 0..{len(self.spatial_scales) - 1}")
+        self.output_size = check_int("output_size", output_size, 1)
+
+    def forward(self, features: Sequence[torch.Tensor], boxes: torch.Tensor, batch_index: torch.Tensor,
+                levels: torch.Tensor) -> torch.Tensor:
+        if len(features) != len(self.spatial_scales):
+            raise ValueError(f"features holds {len(features)} maps; this pooler has {len(self.spatial_scales)} scales")
+        if {f.shape[1] for f in features} != {features[0].shape[1]}:
+            raise ValueError(f"every feature map must have one channel count, got {[f.shape[1] for f in features]}")
+        _check_boxes(boxes, "boxes")
+        if not isinstance(levels, torch.Tensor) or levels.shape != (boxes.shape[0],):
+            raise ValueError(f"levels must be a tensor of shape ({boxes.shape[0]},), got {getattr(levels, 'shape', None)}")
+        if levels.numel() and not bool(((levels >= 0) & (levels < len(self.level_to_map))).all()):
+            raise ValueError(f"levels must lie in [0, {len(self.level_to_map)}), got {sorted(set(levels.tolist()))}")
+        maps = torch.tensor(self.level_to_map, dtype=torch.long, device=levels.device)[levels]
+        out = features[0].new_zeros((boxes.shape[0], features[0].shape[1]) + (self.output_size,) * 3)
+        for m in maps.unique().tolist():
+            rows = torch.nonzero(maps == m).flatten()
+            out[rows] = roi_pool_3d(features[m], boxes[rows], batch_index[rows], self.spatial_scales[m],
+                                    self.output_size)
+        return out
+
+
+class RoIHead(nn.Module):
+    """sample -> pool -> classify -> loss / decode: the second stage of a two-stage 3D detector.
+
+    Args:
+        in_channels: C of the pooled feature maps. num_classes: K thing classes.
+        spatial_scales, level_to_map: the :class:`MultiLevelRoIPool` (one scale per feature map, one map
+            per anchor level). pooled_size: P (4, Section 3.5.3).
+        hidden: widths of the :class:`BoxClassifier`'s hidden layers.
+        box_coder: the classifier's :class:`~priors3d.geometry.boxes.BoxCoder` (its weights scale the
+            box targets in training and the deltas when decoding).
+        batch_size, fg_fraction, fg_threshold, bg_threshold, add_gt: :func:`sample_proposals` per scan.
+        score_threshold, nms: :func:`decode_detections` (per-class NMS of the final detections).
+        level_of_boxes: callable (N, 6) boxes -> (N,) anchor level, for ground-truth boxes appended to the
+            candidates (e.g. :meth:`~priors3d.nn.anchors.AnchorGenerator.assign_level`); None gives them level 0.
+    """
+
+    def __init__(self, in_channels: int, num_classes: int, *, spatial_scales: Sequence[float],
+                 level_to_map: Sequence[int], pooled_size: int = 4, hidden: Sequence[int] = (256, 256, 128),
+                 box_coder: BoxCoder | None = None, batch_size: int = 16, fg_fraction: float = 0.5,
+                 fg_threshold: float = 0.5, bg_threshold: tuple[float, float] = (0.0, 0.2), add_gt: bool = True,
+                 score_threshold: float = 0.05, nms: float | None = None, level_of_boxes=None):
+        super().__init__()
+        self.pooler = MultiLevelRoIPool(spatial_scales, level_to_map, pooled_size)
+        self.classifier = BoxClassifier(in_channels, pooled_size, num_classes=num_classes, hidden=hidden)
+        self.box_coder = box_coder or BoxCoder()
+        self.num_classes = int(num_classes)
+        self.sampling = dict(batch_size=batch_size, fg_fraction=fg_fraction, fg_threshold=fg_threshold,
+                             bg_threshold=tuple(bg_threshold), add_gt=add_gt)
+        self.score_threshold, self.nms = float(score_threshold), nms
+        self.level_of_boxes = level_of_boxes
+
+    def _candidate_levels(self, proposals, gt_boxes: torch.Tensor) -> torch.Tensor:
+        """(P + G,) levels of ``cat([proposal boxes, gt_boxes])``."""
+        if self.level_of_boxes is None or len(gt_boxes) == 0:
+            gt_levels = proposals.levels.new_zeros(len(gt_boxes))
+        else:
+            gt_levels = torch.as_tensor(self.level_of_boxes(gt_boxes), dtype=torch.long, device=proposals.levels.device)
+        return torch.cat([proposals.levels, gt_levels])
+
+    def sample(self, proposals: Sequence, gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tensor],
+               generator: torch.Generator | None = None) -> tuple[ProposalTargets, torch.Tensor, torch.Tensor]:
+        """The batch's RoIs: (targets of all scans, batch_index (S,), levels (S,))."""
+        targets, batch_index, levels = [], [], []
+        for b, (props, boxes, labels) in enumerate(zip(proposals, gt_boxes, gt_labels)):
+            t = sample_proposals(props.boxes, boxes, labels, generator=generator, num_classes=self.num_classes,
+                                 box_coder=self.box_coder, **self.sampling)
+            targets.append(t)
+            batch_index.append(torch.full((len(t),), b, dtype=torch.long))
+            candidate_levels = (self._candidate_levels(props, boxes.to(props.boxes)) if self.sampling["add_gt"]
+                                else props.levels)
+            levels.append(candidate_levels[t.indices])
+        return ProposalTargets.cat(targets), torch.cat(batch_index), torch.cat(levels)
+
+    def losses(self, features: Sequence[torch.Tensor], proposals: Sequence, gt_boxes: Sequence[torch.Tensor],
+               gt_labels: Sequence[torch.Tensor], generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """``loss_cls`` and ``loss_box`` (:func:`classifier_losses`) over the sampled RoIs of a batch.
+
+        Args:
+            features: the feature maps (B, C, ...) the pooler reads. proposals: B
+                :class:`~priors3d.nn.rpn.Proposals`. gt_boxes: B (G_b, 6); gt_labels: B (G_b,) thing indices.
+        """
+        if not len(proposals) == len(gt_boxes) == len(gt_labels):
+            raise ValueError(f"proposals ({len(proposals)}), gt_boxes ({len(gt_boxes)}) and gt_labels "
+                             f"({len(gt_labels)}) must hold one entry per scan")
+        targets, batch_index, levels = self.sample(proposals, gt_boxes, gt_labels, generator)
+        pooled = self.pooler(features, targets.boxes, batch_index.to(targets.boxes.device), levels)
+        logits, deltas = self.classifier(pooled)
+        return classifier_losses(logits, deltas, targets)
+
+    @torch.no_grad()
+    def predict(self, features: Sequence[torch.Tensor], proposals: Sequence,
+                volume_shape: Sequence[int]) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Per scan (boxes (D, 6), labels (D,) thing index, scores (D,)) by :func:`decode_detections`."""
+        results = []
+        for b, props in enumerate(proposals):
+            batch_index = torch.full((len(props),), b, dtype=torch.long, device=props.boxes.device)
+            pooled = self.pooler(features, props.boxes, batch_index, props.levels)
+            logits, deltas = self.classifier(pooled)
+            results.append(decode_detections(logits, deltas, props.boxes, volume_shape,
+                                             score_threshold=self.score_threshold, nms=self.nms,
+                                             box_coder=self.box_coder))
+        return results

@@ -2,8 +2,8 @@
 
 Per level, :class:`RPNHead` scores every anchor (object vs background) and regresses Eq. 3.1 deltas.
 :class:`RegionProposalNetwork` composes the heads with :class:`~priors3d.nn.anchors.AnchorGenerator`,
-:class:`~priors3d.nn.matching.Matcher`, :func:`~priors3d.nn.matching.sample_labels`, the box coder of
-:mod:`priors3d.geometry.boxes` and :func:`~priors3d.geometry.boxes.nms_3d`.
+:class:`~priors3d.nn.matching.Matcher`, :func:`~priors3d.nn.matching.sample_labels`, the
+:class:`~priors3d.geometry.boxes.BoxCoder` (unscaled Eq. 3.1 deltas) and :func:`~priors3d.geometry.boxes.nms_3d`.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..geometry.boxes import box_iou, clip_boxes, decode_boxes, encode_boxes, nms_3d
+from ..geometry.boxes import BoxCoder, box_iou, clip_boxes, nms_3d
 from .anchors import AnchorGenerator
-from .matching import IGNORE, POSITIVE, Matcher, sample_labels
+from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, sample_labels
 
 __all__ = ["RPNHead", "Proposals", "RegionProposalNetwork"]
 
@@ -152,7 +152,12 @@ class RegionProposalNetwork(nn.Module):
         self.heads = nn.ModuleList(
             RPNHead(c, self.anchor_generator.num_anchors(level), hidden_channels) for level, c in enumerate(in_channels)
         )
-        self.matcher = Matcher(positive_threshold, negative_threshold, allow_low_quality)
+        if not 0.0 <= negative_threshold <= positive_threshold <= 1.0:
+            raise ValueError(f"thresholds must satisfy 0 <= negative_threshold <= positive_threshold <= 1, got "
+                             f"negative_threshold={negative_threshold!r}, positive_threshold={positive_threshold!r}")
+        self.matcher = Matcher([negative_threshold, positive_threshold], [NEGATIVE, IGNORE, POSITIVE],
+                               allow_low_quality)
+        self.box_coder = BoxCoder()
         self.batch_size_per_scan = int(batch_size_per_scan)
         self.positive_fraction = float(positive_fraction)
         self.balance_boxes = bool(balance_boxes)
@@ -220,7 +225,7 @@ class RegionProposalNetwork(nn.Module):
     def _propose(self, anchors, levels, logits, deltas, shape) -> Proposals:
         """Decode, clip, drop empty boxes, top ``pre_nms`` by objectness, NMS, keep ``post_nms``."""
         mode = self.training
-        boxes = clip_boxes(decode_boxes(deltas, anchors), shape)
+        boxes = clip_boxes(self.box_coder.decode(deltas, anchors), shape)
         scores = logits.softmax(dim=1)[:, 1]
         valid = torch.nonzero(((boxes[:, 3:] - boxes[:, :3]) > 0).all(dim=1)).flatten()
         candidates = valid[scores[valid].topk(min(self.pre_nms[mode], valid.numel())).indices]
@@ -256,7 +261,7 @@ class RegionProposalNetwork(nn.Module):
             target = (labels[sampled] == POSITIVE).long()
             cls_terms.append(F.cross_entropy(logits[b, sampled], target, reduction="sum"))
             if pos.numel() > 0:
-                targets = encode_boxes(gt[matched[pos]], anchors[pos])
+                targets = self.box_coder.encode(gt[matched[pos]], anchors[pos])
                 box_terms.append(F.smooth_l1_loss(deltas[b, pos], targets, beta=self.smooth_l1_beta, reduction="sum"))
         denominator = max(num_sampled, 1)
         box_sum = torch.stack(box_terms).sum() if box_terms else deltas.sum() * 0.0

@@ -7,11 +7,11 @@ key                  value
 ===================  ==========================================================================
 ``format``           ``"priors3d.checkpoint"`` (:data:`CHECKPOINT_FORMAT`)
 ``schema_version``   :data:`CHECKPOINT_SCHEMA_VERSION`
+``kind``             what was trained (``"sis"``, ``"enet"``, ...); loading checks it
 ``config``           the run's configuration, JSON types only (dict / list / str / number / bool / None)
 ``step``             optimisation steps done so far (int)
 ``model``            ``model.state_dict()``
 ``optimizer``        ``optimizer.state_dict()`` or None
-``scheduler``        ``scheduler.state_dict()`` or None
 ``rng``              ``{"torch": CPU generator state, "cuda": [per-device states]}``
 ``extra``            anything else the trainer keeps (JSON types or tensors), e.g. a loss log
 ===================  ==========================================================================
@@ -20,12 +20,12 @@ Writing is atomic (:func:`priors3d.io.atomic_write_bytes`: a temporary file in t
 ``os.replace``), so an interrupted run leaves the previous checkpoint intact, never a half-written one.
 Loading uses ``torch.load(..., weights_only=True)``, which unpickles only tensors and plain containers:
 a checkpoint file cannot run code. Every problem (missing, truncated or corrupted file, another format
-or version, a configuration that differs from the caller's, weights that do not fit the model) raises
-:class:`CheckpointError` naming the file.
+or version, a checkpoint of another kind, a configuration that differs from the caller's, weights that do
+not fit the model) raises :class:`CheckpointError` naming the file.
 
-Exact resumption: restoring model, optimizer, scheduler *and* the torch random state
-(``restore_rng=True``) continues a run bit for bit, provided the trainer draws its data order from the
-step number (or keeps its own generator state in ``extra``).
+Exact resumption: restoring model, optimizer *and* the torch random state (``restore_rng=True``)
+continues a run bit for bit, provided the trainer draws its data order from the step number (as
+:func:`priors3d.train.loop.run_training` requires); learning-rate schedules are functions of the step.
 """
 
 from __future__ import annotations
@@ -33,8 +33,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -45,7 +43,7 @@ __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_SCHEMA_VERSION", "CheckpointError", 
            "load_checkpoint", "config_differences"]
 
 CHECKPOINT_FORMAT = "priors3d.checkpoint"
-CHECKPOINT_SCHEMA_VERSION = 1
+CHECKPOINT_SCHEMA_VERSION = 2  # 2: records the kind; no scheduler state
 _MISSING = "<missing>"
 
 
@@ -97,7 +95,7 @@ def _rng_state() -> dict:
     return {"torch": torch.get_rng_state(), "cuda": cuda}
 
 
-def save_checkpoint(path, *, model: torch.nn.Module, step: int, config: dict, optimizer=None, scheduler=None,
+def save_checkpoint(path, *, model: torch.nn.Module, step: int, config: dict, kind: str, optimizer=None,
                     extra: dict | None = None) -> Path:
     """Write a checkpoint atomically (see the module docstring for its contents).
 
@@ -106,7 +104,8 @@ def save_checkpoint(path, *, model: torch.nn.Module, step: int, config: dict, op
         model: the ``nn.Module`` whose ``state_dict()`` is saved.
         step: non-negative int, optimisation steps done.
         config: the run's configuration, JSON types only (tuples are stored as lists).
-        optimizer, scheduler: optional; their ``state_dict()`` is saved.
+        kind: a non-empty string naming what was trained (``"sis"``, ``"enet"``, ...).
+        optimizer: optional; its ``state_dict()`` is saved.
         extra: optional dict of JSON types and tensors (what ``torch.load(weights_only=True)`` reads).
     Returns:
         ``path`` as a Path.
@@ -117,14 +116,15 @@ def save_checkpoint(path, *, model: torch.nn.Module, step: int, config: dict, op
         raise ValueError(f"step={step!r} must be a non-negative integer")
     if not isinstance(config, dict):
         raise ValueError(f"config must be a dict, got {type(config).__name__}")
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"kind={kind!r} must be a non-empty string naming what was trained")
     if extra is not None and not isinstance(extra, dict):
         raise ValueError(f"extra must be a dict or None, got {type(extra).__name__}")
     state = {
-        "format": CHECKPOINT_FORMAT, "schema_version": CHECKPOINT_SCHEMA_VERSION,
+        "format": CHECKPOINT_FORMAT, "schema_version": CHECKPOINT_SCHEMA_VERSION, "kind": kind,
         "config": _json_like(config, ""), "step": step,
         "model": model.state_dict(),
         "optimizer": None if optimizer is None else optimizer.state_dict(),
-        "scheduler": None if scheduler is None else scheduler.state_dict(),
         "rng": _rng_state(), "extra": {} if extra is None else extra,
     }
     buffer = io.BytesIO()
@@ -141,15 +141,16 @@ def _restore(path: Path, what: str, target, state) -> None:
         raise CheckpointError(f"{path.name}: the saved {what} state does not fit the given {what} ({exc})") from None
 
 
-def load_checkpoint(path, *, model=None, optimizer=None, scheduler=None, config: dict | None = None,
+def load_checkpoint(path, *, model=None, optimizer=None, config: dict | None = None, kind: str | None = None,
                     map_location="cpu", restore_rng: bool = False) -> dict:
     """Read a checkpoint written by :func:`save_checkpoint`, optionally restoring objects from it.
 
     Args:
         path: the checkpoint file.
-        model, optimizer, scheduler: when given, their ``load_state_dict`` is called with the saved state.
+        model, optimizer: when given, their ``load_state_dict`` is called with the saved state.
         config: when given, must equal the saved config (tuples and lists compare equal); otherwise
             :class:`CheckpointError` lists every differing key with both values.
+        kind: when given, must equal the saved kind (a 3D-SIS checkpoint is not an ENet one).
         map_location: where tensors are loaded (default "cpu").
         restore_rng: also restore the torch CPU (and CUDA) random state, for an exact resumption.
     Returns:
@@ -162,8 +163,7 @@ def load_checkpoint(path, *, model=None, optimizer=None, scheduler=None, config:
         raise CheckpointError(f"{path.name}: checkpoint not found (looked for {path})")
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError, ValueError,
-            KeyError, AttributeError, UnicodeDecodeError) as exc:
+    except Exception as exc:  # junk bytes fail the unpickler in many ways (IndexError, struct.error, ...)
         raise CheckpointError(f"{path.name}: cannot be read, the file is truncated or corrupted "
                               f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
@@ -174,6 +174,9 @@ def load_checkpoint(path, *, model=None, optimizer=None, scheduler=None, config:
     if version != CHECKPOINT_SCHEMA_VERSION:
         raise CheckpointError(f"{path.name}: checkpoint schema version {version!r}, this priors3d reads version "
                               f"{CHECKPOINT_SCHEMA_VERSION}; train again to write a current checkpoint")
+    if kind is not None and state.get("kind") != kind:
+        raise CheckpointError(f"{path.name}: holds a {state.get('kind')!r} model, expected {kind!r}; train one "
+                              f"with `python -m priors3d train {kind}`")
     if config is not None:
         if not isinstance(config, dict):
             raise ValueError(f"config must be a dict or None, got {type(config).__name__}")
@@ -185,8 +188,6 @@ def load_checkpoint(path, *, model=None, optimizer=None, scheduler=None, config:
         _restore(path, "model", model, state["model"])
     if optimizer is not None:
         _restore(path, "optimizer", optimizer, state["optimizer"])
-    if scheduler is not None:
-        _restore(path, "scheduler", scheduler, state["scheduler"])
     if restore_rng:
         torch.set_rng_state(state["rng"]["torch"].cpu())
         if torch.cuda.is_available() and state["rng"]["cuda"]:

@@ -15,11 +15,11 @@ pre-training on a dataset folder made by ``python -m priors3d make-data``:
   ``1 / ln(1.02 + p_c)`` (``p_c`` = the class's share of the labelled training pixels; ``weighted=True``)
   are available, but on the compact budget they cost mIoU (measured below), so the default is unweighted.
 * **Optimiser.** Adam with a linear warm-up over the first 5% of the steps, then a cosine decay to zero
-  (``torch.optim.lr_scheduler.LambdaLR``); weight decay 1e-4 on the convolution kernels only (not on
+  (:class:`priors3d.train.loop.WarmupCosine`); weight decay 1e-4 on the convolution kernels only (not on
   BatchNorm and PReLU parameters). SGD with Nesterov momentum 0.9 did worse (measured below).
-* **Checkpoints.** ``out_dir/enet.pt`` (:func:`~priors3d.train.checkpoint.save_checkpoint`) every
-  ``checkpoint_every`` steps and at the end. ``resume=True`` continues from it: model, optimiser,
-  scheduler and the torch random state (dropout) are restored, and since the data order depends only on
+* **Checkpoints.** ``out_dir/enet.pt`` (kind ``"enet"``, written by :func:`priors3d.train.loop.run_training`)
+  every ``checkpoint_every`` steps and at the end. ``resume=True`` continues from it: model, optimiser
+  and the torch random state (dropout) are restored, and since the data order depends only on
   ``(seed, step)`` the resumed run ends with exactly the parameters of an uninterrupted one. The run's
   configuration (including ``steps``, which shapes the learning-rate schedule) must match the
   checkpoint's; to train longer, start a new run.
@@ -68,7 +68,9 @@ from ..data.scan import load_scan
 from ..eval.semantic import confusion_matrix, pixel_accuracy, semantic_iou
 from ..io import write_json
 from ..nn.enet import ENetEncoder
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ..validation import check_int
+from .checkpoint import CheckpointError, load_checkpoint
+from .loop import Stage, WarmupCosine, check_checkpoint_free, run_training
 
 __all__ = ["DEFAULT_STEPS", "DEFAULT_LR", "CHECKPOINT_NAME", "METRICS_NAME", "load_frames", "class_weights",
            "train_enet", "evaluate_enet", "load_enet"]
@@ -78,6 +80,7 @@ __all__ = ["DEFAULT_STEPS", "DEFAULT_LR", "CHECKPOINT_NAME", "METRICS_NAME", "lo
 DEFAULT_STEPS = 500
 DEFAULT_LR = 5e-3
 CHECKPOINT_NAME = "enet.pt"
+CHECKPOINT_KIND = "enet"
 METRICS_NAME = "enet_metrics.json"
 WEIGHT_DECAY = 1e-4
 WARMUP_FRACTION = 0.05
@@ -138,17 +141,6 @@ def _batch(step: int, seed: int, num_frames: int, batch_size: int) -> tuple[np.n
     return frames, flips
 
 
-def _schedule(steps: int):
-    warmup = max(1, int(round(WARMUP_FRACTION * steps)))
-
-    def factor(step: int) -> float:
-        if step < warmup:
-            return (step + 1) / warmup
-        return 0.5 * (1.0 + math.cos(math.pi * min(step - warmup, steps - warmup) / max(steps - warmup, 1)))
-
-    return factor
-
-
 def _optimizer(model: ENetEncoder, lr: float) -> torch.optim.Optimizer:
     decay = [p for p in model.parameters() if p.ndim > 1]  # convolution kernels
     rest = [p for p in model.parameters() if p.ndim <= 1]  # BatchNorm, PReLU, biases
@@ -160,12 +152,6 @@ def _loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor) -> 
     if not (labels > 0).any():  # an all-void batch: no signal (cross entropy would give NaN)
         return logits.sum() * 0.0
     return F.cross_entropy(logits, labels, weight=weights, ignore_index=0)
-
-
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-    return int(value)
 
 
 @torch.no_grad()
@@ -208,7 +194,7 @@ def evaluate_enet(model: ENetEncoder, colour: np.ndarray, labels: np.ndarray, ba
 
 def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int = 16, lr: float = DEFAULT_LR,
                seed: int = 0, resume: bool = False, progress: bool = True, device="cpu",
-               checkpoint_every: int = 100, weighted: bool = False) -> dict:
+               checkpoint_every: int = 100, weighted: bool = False, overwrite: bool = False) -> dict:
     """Pre-train the 2D encoder on the frames of a dataset's train split and evaluate it on val (Section 3.5.1).
 
     See the module docstring for data, batches, loss, optimiser, checkpoints and the resume rule.
@@ -218,8 +204,9 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
         out_dir: where ``enet.pt`` and ``enet_metrics.json`` go (created).
         steps: optimisation steps (>= 1). batch_size: frames per step (>= 1). lr: Adam's peak rate (> 0).
         seed: seeds the initial weights, the data order, the flips and dropout.
-        resume: continue from ``out_dir/enet.pt`` when it exists (else start afresh); False starts
-            afresh and overwrites it.
+        resume: continue from ``out_dir/enet.pt`` when it exists (else start afresh).
+        overwrite: without ``resume``, replace an existing ``enet.pt`` (otherwise refused:
+            :class:`~priors3d.train.loop.CheckpointExistsError`).
         progress: tqdm bars with the running loss.
         device: torch device for training and evaluation.
         checkpoint_every: steps between checkpoints (>= 1); one is always written at the end.
@@ -235,16 +222,17 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
         another configuration.
     """
     clock = time.perf_counter()
-    steps = _check_int("steps", steps, 1)
-    batch_size = _check_int("batch_size", batch_size, 1)
-    seed = _check_int("seed", seed, 0)
-    checkpoint_every = _check_int("checkpoint_every", checkpoint_every, 1)
+    steps = check_int("steps", steps, 1)
+    batch_size = check_int("batch_size", batch_size, 1)
+    seed = check_int("seed", seed, 0)
+    checkpoint_every = check_int("checkpoint_every", checkpoint_every, 1)
     if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr={lr!r} must be a positive number")
     device = torch.device(device)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / CHECKPOINT_NAME
+    check_checkpoint_free(path, resume, overwrite)  # before loading the frames
 
     colour, labels, train_names = load_frames(data_dir, "train", progress)
     if len(colour) == 0:
@@ -254,39 +242,30 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
     weights = (class_weights(labels, model.num_classes) if weighted
                else torch.ones(model.num_classes)).to(device)
     optimizer = _optimizer(model, float(lr))
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(steps))
-    config = {"kind": "enet", "model": model.config(), "steps": steps, "batch_size": batch_size, "lr": float(lr),
+    schedule = WarmupCosine(float(lr), steps, WARMUP_FRACTION)
+    config = {"model": model.config(), "steps": steps, "batch_size": batch_size, "lr": float(lr),
               "seed": seed, "weighted": bool(weighted), "optimizer": "adam", "weight_decay": WEIGHT_DECAY,
-              "warmup_fraction": WARMUP_FRACTION, "schedule": "warmup+cosine", "train_scans": train_names}
-    start, log = 0, []
-    if resume and path.exists():
-        state = load_checkpoint(path, model=model, optimizer=optimizer, scheduler=scheduler, config=config,
-                                map_location=device, restore_rng=True)
-        start, log = int(state["step"]), list(state["extra"].get("log", []))
+              **schedule.to_dict(), "train_scans": train_names}
     data_seconds = time.perf_counter() - clock
 
-    clock = time.perf_counter()
-    model.train()
-    bar = tqdm(total=steps, initial=start, desc="train ENet (2D)", unit="step", disable=not progress)
-    for step in range(start, steps):
+    def batch(step: int):
         frames, flips = _batch(step, seed, len(colour), batch_size)
         images = model.normalize(colour[frames])
         target = torch.from_numpy(labels[frames]).to(device).long()
         flip = torch.from_numpy(flips).to(device)
-        images = torch.where(flip[:, None, None, None], images.flip(-1), images)
-        target = torch.where(flip[:, None, None], target.flip(-1), target)
-        loss = _loss(model(images)[1], target, weights)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        scheduler.step()
-        log.append(round(loss.item(), 5))
-        bar.set_postfix(loss=f"{log[-1]:.3f}")
-        bar.update(1)
-        if (step + 1) % checkpoint_every == 0 or step + 1 == steps:
-            save_checkpoint(path, model=model, optimizer=optimizer, scheduler=scheduler, step=step + 1,
-                            config=config, extra={"log": log})
-    bar.close()
+        return (torch.where(flip[:, None, None, None], images.flip(-1), images),
+                torch.where(flip[:, None, None], target.flip(-1), target))
+
+    def loss(batch, stage: str, step: int) -> dict:
+        images, target = batch
+        return {"loss": _loss(model(images)[1], target, weights)}
+
+    clock = time.perf_counter()
+    run = run_training(model, optimizer, stages=[Stage("train", steps)], loss_fn=loss, batch_fn=batch,
+                       lr_at=schedule, kind=CHECKPOINT_KIND, config=config, checkpoint=path,
+                       checkpoint_every=checkpoint_every, resume=resume, overwrite=overwrite, progress=progress,
+                       desc="train ENet (2D)")
+    start, log = run.resumed_from, run.log
     train_seconds = time.perf_counter() - clock
     train_frames = len(colour)
     del colour, labels
@@ -297,7 +276,7 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
     eval_seconds = time.perf_counter() - clock
     result = {
         **metrics, "split": "val", "val_scans": len(val_names), "steps": steps, "resumed_from": start,
-        "train_frames": train_frames, "final_loss": log[-1] if log else None,
+        "train_frames": train_frames, "final_loss": round(log[-1]["loss"], 5) if log else None,
         "seconds": {"data": round(data_seconds, 2), "train": round(train_seconds, 2), "eval": round(eval_seconds, 2),
                     "total": round(data_seconds + train_seconds + eval_seconds, 2)},
         "checkpoint": str(path), "config": {k: v for k, v in config.items() if k != "train_scans"},
@@ -317,11 +296,11 @@ def load_enet(path, device="cpu") -> ENetEncoder:
         :class:`CheckpointError` when the file is missing or damaged, is not an ENet checkpoint, or its
         weights do not fit the configuration it names.
     """
-    state = load_checkpoint(path, map_location=device)
+    state = load_checkpoint(path, map_location=device, kind=CHECKPOINT_KIND)
     config = state["config"]
-    if config.get("kind") != "enet" or not isinstance(config.get("model"), dict):
-        raise CheckpointError(f"{Path(path).name}: not an ENet checkpoint (config kind {config.get('kind')!r}, "
-                              f"expected 'enet'); train one with `python -m priors3d train enet`")
+    if not isinstance(config.get("model"), dict):
+        raise CheckpointError(f"{Path(path).name}: its configuration holds no model settings; train one with "
+                              f"`python -m priors3d train enet`")
     try:
         model = ENetEncoder(**config["model"])
     except (TypeError, ValueError) as exc:

@@ -16,27 +16,28 @@ depend only on ``(seed, t)``, so an interrupted and resumed run gives the same m
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
-from ..classes import THING_NAMES, semantic_id
-from ..data.datasets import ChunkDataset, DetectionSample, detection_sample, load_split, observed_boxes
+from ..data.datasets import ChunkDataset, load_split, observed_boxes
 from ..data.scan import Scan
 from ..eval.benchmark_files import ground_truth_ids, write_ground_truth, write_predictions
-from ..eval.instances import Instances, evaluate_instances
+from ..eval.detection import evaluate_detector, variant_table
 from ..io import atomic_write_text, write_json
-from ..models.sis import STAGES, SIS3D, Detections, SISConfig, anchors_from_boxes
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
+from ..validation import check_int
+from .checkpoint import load_checkpoint
 from .enet import load_enet
+from .loop import ConstantThenDecay, check_checkpoint_free, run_training, stages_from_steps
 
-__all__ = ["VARIANTS", "RECIPES", "SISRecipe", "build_model", "training_box_sizes", "train_sis", "load_sis",
-           "scan_instances", "predicted_instances", "evaluate_sis", "checkpoint_path", "variant_table",
-           "evaluate_variants"]
+__all__ = ["VARIANTS", "RECIPES", "SISRecipe", "CHECKPOINT_KIND", "build_model", "training_box_sizes", "train_sis",
+           "load_sis", "checkpoint_path", "evaluate_variants"]
+
+#: The kind recorded in 3D-SIS checkpoints (:mod:`priors3d.train.checkpoint`).
+CHECKPOINT_KIND = "sis"
 
 #: variant name -> (uses colour, frames per training chunk)
 VARIANTS = {"geo": (False, 0), "geo+1view": (True, 1), "geo+3views": (True, 3), "geo+5views": (True, 5)}
@@ -68,12 +69,12 @@ class SISRecipe:
     checkpoint_every: int = 50
 
     def __post_init__(self):
-        if int(self.lr_decay_steps) != self.lr_decay_steps or self.lr_decay_steps < 0:
-            raise ValueError(f"lr_decay_steps={self.lr_decay_steps!r} must be a non-negative integer")
+        stages_from_steps(STAGES, self.steps)  # one positive length per stage
+        check_int("lr_decay_steps", self.lr_decay_steps, 0)
 
-    def lr_at(self, step: int) -> float:
-        """Learning rate of step ``step`` (0-based): ``lr``, and ``lr / 10`` for the last ``lr_decay_steps``."""
-        return self.lr / 10 if step >= sum(self.steps) - self.lr_decay_steps else self.lr
+    def schedule(self) -> ConstantThenDecay:
+        """Learning rate per step (0-based): ``lr``, and ``lr / 10`` for the last ``lr_decay_steps``."""
+        return ConstantThenDecay(self.lr, int(sum(self.steps)), self.lr_decay_steps)
 
     def to_dict(self) -> dict:
         return {"steps": list(self.steps), "optimizer": self.optimizer, "lr": self.lr,
@@ -131,17 +132,9 @@ def dataset_item(dataset: ChunkDataset, position: int, seed: int):
     return dataset[int(np.random.default_rng([seed, epoch]).permutation(len(dataset))[index])]
 
 
-def _stage_of(step: int, steps) -> str:
-    bounds = np.cumsum(steps)
-    for stage, bound in zip(STAGES, bounds):
-        if step < bound:
-            return stage
-    return STAGES[-1]
-
-
 def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISRecipe | str = "compact",
-              enet_path=None, seed: int = 0, resume: bool = False, progress: bool = True, device="cpu",
-              limit_scans: int | None = None) -> dict:
+              enet_path=None, seed: int = 0, resume: bool = False, overwrite: bool = False, progress: bool = True,
+              device="cpu", limit_scans: int | None = None) -> dict:
     """Train one 3D-SIS variant on the train split of ``data_dir``; returns a summary dict.
 
     Args:
@@ -152,16 +145,20 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
         enet_path: the trained 2D encoder (``train enet``); required for colour variants.
         seed: fixes anchors' k-means, chunks, sampling and initialisation.
         resume: continue from ``sis_<variant>.pt`` if it exists (its configuration must match).
+        overwrite: without ``resume``, replace an existing checkpoint (otherwise refused).
         limit_scans: train on the first N training scans only (tests).
 
-    The summary (also in ``<out>/sis_<variant>_train.json`` with the per-step ``log``) gives
-    ``train_seconds`` of this call and ``stage_seconds``, the seconds of each stage's forward and backward
-    passes and updates over the whole run, resumed parts included (each log row holds its step's
-    ``seconds``; reading the chunks and writing checkpoints are left out).
+    The loop is :func:`priors3d.train.loop.run_training` with the stages of :data:`STAGES`. The summary (also
+    in ``<out>/sis_<variant>_train.json`` with the per-step ``log``) gives ``train_seconds`` of this call
+    and ``stage_seconds``, the seconds of each stage's forward and backward passes and updates over the
+    whole run, resumed parts included (each log row holds its step's ``seconds``; reading the chunks and
+    writing checkpoints are left out).
     """
     use_color, num_views = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
     out = Path(out_dir)
+    path = checkpoint_path(out, variant)
+    check_checkpoint_free(path, resume, overwrite)  # before minutes of loading
     out.mkdir(parents=True, exist_ok=True)
     scans = load_split(data_dir, "train", limit=limit_scans)
     voxel_size = float(scans[0].grid.voxel_size)
@@ -171,149 +168,39 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
                        color_channels=channels)
     torch.manual_seed(seed)
     model = build_model(config, enet_path, device)
-    optimizer = _optimizer(model, recipe)
     run_config = {"model": config.to_dict(), "recipe": recipe.to_dict(), "variant": variant, "seed": seed,
                   "train_scans": [s.name for s in scans]}
-    path = checkpoint_path(out, variant)
-    start = 0
-    log = []
-    if resume and path.exists():
-        state = load_checkpoint(path, model=model, optimizer=optimizer, config=run_config)
-        start = int(state["step"])
-        log = list(state.get("extra", {}).get("log", []))
     dataset = ChunkDataset(scans, num_views=num_views, seed=seed, pad=True)
-    total = int(sum(recipe.steps))
-    bar = tqdm(total=total, initial=start, desc=f"train 3D-SIS {variant}", disable=not progress)
-    model.train()
-    t0 = time.perf_counter()
-    for step in range(start, total):
-        stage = _stage_of(step, recipe.steps)
-        batch = [dataset_item(dataset, step * recipe.batch_size + b, seed).to(device)
-                 for b in range(recipe.batch_size)]
-        generator = torch.Generator().manual_seed(seed * 1_000_003 + step)
-        step_start = time.perf_counter()
-        for group in optimizer.param_groups:
-            group["lr"] = recipe.lr_at(step)
-        losses = model.losses(batch, stage, generator=generator)
-        loss = sum(losses.values())
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        row = {"step": step + 1, "stage": stage, **{k: round(v.item(), 5) for k, v in losses.items()},
-               "seconds": round(time.perf_counter() - step_start, 3)}
-        log.append(row)
-        bar.set_postfix(stage=stage, loss=f"{loss.item():.3f}")
-        bar.update(1)
-        stage_end = step + 1 in np.cumsum(recipe.steps)
-        if (step + 1) % recipe.checkpoint_every == 0 or stage_end:
-            save_checkpoint(path, model=model, optimizer=optimizer, step=step + 1, config=run_config,
-                            extra={"log": log})
-    bar.close()
-    seconds = time.perf_counter() - t0
-    stage_seconds = {stage: round(sum(r.get("seconds", 0.0) for r in log if r["stage"] == stage), 1)
-                     for stage in STAGES}
-    summary = {"variant": variant, "steps": total, "resumed_from": start, "train_seconds": round(seconds, 1),
-               "stage_seconds": stage_seconds, "checkpoint": str(path), "final_losses": log[-1] if log else {}}
+
+    def batch(step: int):
+        return [dataset_item(dataset, step * recipe.batch_size + b, seed).to(device) for b in range(recipe.batch_size)]
+
+    def losses(samples, stage: str, step: int) -> dict:
+        return model.losses(samples, stage, generator=torch.Generator().manual_seed(seed * 1_000_003 + step))
+
+    run = run_training(model, _optimizer(model, recipe), stages=stages_from_steps(STAGES, recipe.steps),
+                       loss_fn=losses, batch_fn=batch, lr_at=recipe.schedule(), kind=CHECKPOINT_KIND,
+                       config=run_config, checkpoint=path, checkpoint_every=recipe.checkpoint_every, resume=resume,
+                       overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
+    log = [{k: round(v, 5) if isinstance(v, float) and k != "seconds" else v for k, v in row.items()}
+           for row in run.log]
+    summary = {"variant": variant, "steps": int(sum(recipe.steps)), "resumed_from": run.resumed_from,
+               "train_seconds": round(run.seconds, 1), "stage_seconds": run.stage_seconds, "checkpoint": str(path),
+               "final_losses": log[-1] if log else {}}
     write_json(out / f"sis_{variant}_train.json", {**summary, "log": log})
     return summary
 
 
 def load_sis(path, enet_path=None, device="cpu") -> SIS3D:
     """Load a trained :class:`SIS3D` from ``train_sis``'s checkpoint (eval mode)."""
-    state = load_checkpoint(path, map_location=device)
+    state = load_checkpoint(path, map_location=device, kind=CHECKPOINT_KIND)
     config = SISConfig.from_dict(state["config"]["model"])
     model = build_model(config, enet_path, device)
     model.load_state_dict(state["model"])
     return model.eval()
 
 
-# --- evaluation --------------------------------------------------------------------------------------------
-def _domain(sample: DetectionSample) -> torch.Tensor:
-    """Flat indices of the evaluation domain: the labelled observed surface (semantic > 0).
-
-    The ScanNet benchmark scores masks on mesh vertices, i.e. on the surface; the voxel analogue is the
-    observed surface voxels, which are exactly the voxels with a semantic label. Wall and floor voxels are in
-    the domain but belong to no evaluated class (the benchmark's "void").
-    """
-    return torch.nonzero(sample.semantic.flatten() > 0).flatten()
-
-
-def scan_instances(sample: DetectionSample) -> tuple[Instances, np.ndarray]:
-    """Ground truth of a sample as :class:`Instances` over its domain, and the domain's void flags."""
-    domain = _domain(sample)
-    inst = sample.instance.flatten()[domain]
-    ids = torch.arange(1, len(sample.boxes) + 1)
-    masks = (inst[None, :] == ids[:, None]).numpy()
-    classes = np.array([semantic_id(int(c)) for c in sample.labels], dtype=np.int64)
-    void = ~np.isin(sample.semantic.flatten()[domain].numpy(), np.array([semantic_id(i) for i in range(len(THING_NAMES))]))
-    return Instances(classes=classes, masks=masks, boxes=sample.boxes.numpy().astype(np.float64)), void
-
-
-def predicted_instances(sample: DetectionSample, detections: Detections) -> Instances:
-    """Predictions of a sample as :class:`Instances` over the same domain as :func:`scan_instances`."""
-    domain = _domain(sample)
-    D = len(detections.boxes)
-    if detections.masks is not None and D:
-        masks = detections.masks.reshape(D, -1)[:, domain].numpy()
-    else:
-        masks = np.zeros((D, len(domain)), dtype=bool)
-    classes = np.array([semantic_id(int(c)) for c in detections.labels], dtype=np.int64)
-    return Instances(classes=classes, masks=masks, boxes=detections.boxes.numpy().astype(np.float64),
-                     scores=detections.scores.numpy().astype(np.float64))
-
-
-def evaluate_sis(model: SIS3D, scans: list[Scan], progress: bool = True, with_masks: bool = True) -> dict:
-    """Detection AP (box IoU) and instance segmentation AP (mask IoU) at 0.25 and 0.5 on whole scans.
-
-    Returns ``{"box": APTable, "mask": APTable | None, "seconds_per_scan": float, "scans": [...],
-    "instances": [(name, predicted Instances, ground-truth Instances), ...]}``; the per-scan entries hold
-    the scan's grid shape, frame count and forward seconds (Table 4.7's analogue).
-    """
-    preds, gts, voids, timings = [], [], [], []
-    class_ids = [semantic_id(i) for i in range(len(THING_NAMES))]
-    for scan in tqdm(scans, desc="evaluate 3D-SIS", disable=not progress):
-        sample = detection_sample(scan)
-        t = time.perf_counter()
-        det = model.predict(sample, with_masks=with_masks)
-        timings.append({"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
-                        "seconds": round(time.perf_counter() - t, 3)})
-        gt, void = scan_instances(sample)
-        gts.append(gt)
-        voids.append(void)
-        preds.append(predicted_instances(sample, det))
-    box = evaluate_instances(preds, gts, class_ids, kind="box")
-    mask = evaluate_instances(preds, gts, class_ids, kind="mask", void=voids) if with_masks else None
-    return {"box": box, "mask": mask, "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])),
-            "scans": timings, "instances": [(s.name, p, g) for s, p, g in zip(scans, preds, gts)]}
-
-
-def variant_table(results: dict, kind: str, threshold: float) -> str:
-    """Markdown table in the form of Tables 3.3 / 3.5: one row per variant, AP (%) per class and the mean.
-
-    Args:
-        results: variant -> the dict of :func:`evaluate_sis` (or of its ``to_dict`` form in ``tables``).
-        kind: "mask" (instance segmentation, Table 3.3) or "box" (detection, Table 3.5).
-        threshold: 0.25 or 0.5.
-    """
-    rows = []
-    header = None
-    for variant, result in results.items():
-        table = result[kind]
-        if table is None:
-            continue
-        t = list(table.thresholds).index(threshold)
-        if header is None:
-            header = ["variant"] + list(table.class_names) + ["avg"]
-        cells = ["n/a" if np.isnan(v) else f"{100 * v:.1f}" for v in table.ap[:, t]]
-        mean = table.mean[t]
-        rows.append([variant] + cells + ["n/a" if np.isnan(mean) else f"{100 * mean:.1f}"])
-    if header is None:
-        return ""
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
+# --- evaluation ---------------------------------------------------------------------------------------------
 def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
                       progress: bool = True, write_benchmark_files: bool = True) -> dict:
     """Evaluate trained variants on a split's whole scans; write the tables, metrics and benchmark files.
@@ -331,7 +218,7 @@ def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), s
     for variant in variants:
         _check_variant(variant)
         model = load_sis(checkpoint_path(models_dir, variant), enet_path=enet)
-        results[variant] = evaluate_sis(model, scans, progress=progress)
+        results[variant] = evaluate_detector(model, scans, progress=progress, desc=f"evaluate 3D-SIS {variant}")
     if write_benchmark_files and variants:
         for name, pred, gt in results[variants[-1]]["instances"]:
             write_predictions(out / "benchmark" / "pred", name, pred)

@@ -1,0 +1,138 @@
+"""Evaluating a detector on whole scans: ground truth and predictions as :class:`Instances` over an
+evaluation domain, box and mask AP at IoU 0.25 and 0.5 (the ScanNet benchmark's semantics), forward times.
+
+The **domain** is the set of voxels on which masks are compared, the voxel analogue of the benchmark's mesh
+vertices:
+
+- ``"surface"`` (3D-SIS): the labelled observed surface voxels (semantic > 0). Ground-truth masks are the
+  objects' observed surface voxels; wall and floor voxels belong to no evaluated class (the benchmark's
+  void).
+- ``"grid"`` (RevealNet's completion): every voxel of the grid. Ground-truth masks are the objects'
+  complete geometry (``DetectionSample.complete``), seen and unseen; there is no void.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..classes import THING_NAMES, semantic_id
+from ..data.datasets import DetectionSample, detection_sample
+from ..data.scan import Scan
+from .instances import Instances, evaluate_instances
+
+__all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
+           "variant_table"]
+
+DOMAINS = ("surface", "grid")
+_CLASS_IDS = [semantic_id(i) for i in range(len(THING_NAMES))]
+
+
+def _check_domain(domain: str) -> str:
+    if domain not in DOMAINS:
+        raise ValueError(f"domain={domain!r}; expected one of {DOMAINS}")
+    return domain
+
+
+def domain_indices(sample: DetectionSample, domain: str = "surface") -> torch.Tensor:
+    """(N,) int64 flat indices (into X * Y * Z) of the evaluation domain of ``sample`` (module docstring)."""
+    if _check_domain(domain) == "grid":
+        return torch.arange(sample.semantic.numel())
+    return torch.nonzero(sample.semantic.flatten() > 0).flatten()
+
+
+def scan_instances(sample: DetectionSample, domain: str = "surface") -> tuple[Instances, np.ndarray]:
+    """Ground truth of a sample as :class:`Instances` over its domain (G masks of N domain voxels), and the
+    domain's (N,) bool void flags. The ``"grid"`` domain needs ``sample.complete``."""
+    index = domain_indices(sample, domain)
+    if domain == "grid":
+        if sample.complete is None:
+            raise ValueError(f"sample {sample.name!r} has no complete masks; make it with "
+                             f"detection_sample(scan, complete_masks=True) to evaluate on the grid")
+        masks = sample.complete.reshape(len(sample.boxes), -1)[:, index].numpy()
+        void = np.zeros(len(index), dtype=bool)
+    else:
+        inst = sample.instance.flatten()[index]
+        ids = torch.arange(1, len(sample.boxes) + 1)
+        masks = (inst[None, :] == ids[:, None]).numpy()
+        void = ~np.isin(sample.semantic.flatten()[index].numpy(), np.array(_CLASS_IDS))
+    classes = np.array([semantic_id(int(c)) for c in sample.labels], dtype=np.int64)
+    return Instances(classes=classes, masks=masks, boxes=sample.boxes.numpy().astype(np.float64)), void
+
+
+def predicted_instances(sample: DetectionSample, detections, domain: str = "surface") -> Instances:
+    """Detections (boxes (D, 6), labels (D,), scores (D,), masks (D, X, Y, Z) or None) of a sample as
+    :class:`Instances` over the same domain as :func:`scan_instances`."""
+    index = domain_indices(sample, domain)
+    count = len(detections.boxes)
+    if detections.masks is not None and count:
+        masks = detections.masks.reshape(count, -1)[:, index].numpy()
+    else:
+        masks = np.zeros((count, len(index)), dtype=bool)
+    classes = np.array([semantic_id(int(c)) for c in detections.labels], dtype=np.int64)
+    return Instances(classes=classes, masks=masks, boxes=detections.boxes.numpy().astype(np.float64),
+                     scores=detections.scores.numpy().astype(np.float64))
+
+
+def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxes: str = "observed",
+                      with_masks: bool = True, progress: bool = True, desc: str = "evaluate") -> dict:
+    """Detection AP (box IoU) and instance AP (mask IoU) at 0.25 and 0.5 of ``model`` on whole scans.
+
+    Args:
+        model: anything with ``predict(sample, with_masks=...)`` returning detections (boxes, labels,
+            scores, masks), e.g. :class:`priors3d.models.sis.SIS3D`.
+        scans: the scans, each evaluated whole with all its frames (Section 3.9).
+        domain: the mask domain (module docstring). boxes: the ground-truth box kind of
+            :func:`~priors3d.data.datasets.detection_sample` ("observed" for 3D-SIS, "amodal" for completion).
+        with_masks: also predict and score masks.
+    Returns:
+        ``{"box": APTable, "mask": APTable | None, "seconds_per_scan": float, "scans": [...],
+        "instances": [(name, predicted Instances, ground-truth Instances), ...]}``; the per-scan entries hold
+        the scan's grid shape, frame count and forward seconds (Table 4.7's analogue).
+    """
+    _check_domain(domain)
+    preds, gts, voids, timings = [], [], [], []
+    for scan in tqdm(scans, desc=desc, disable=not progress):
+        sample = detection_sample(scan, boxes=boxes, complete_masks=domain == "grid")
+        start = time.perf_counter()
+        det = model.predict(sample, with_masks=with_masks)
+        timings.append({"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
+                        "seconds": round(time.perf_counter() - start, 3)})
+        gt, void = scan_instances(sample, domain)
+        gts.append(gt)
+        voids.append(void)
+        preds.append(predicted_instances(sample, det, domain))
+    box = evaluate_instances(preds, gts, _CLASS_IDS, kind="box")
+    mask = evaluate_instances(preds, gts, _CLASS_IDS, kind="mask", void=voids) if with_masks else None
+    return {"box": box, "mask": mask, "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])),
+            "scans": timings, "instances": [(s.name, p, g) for s, p, g in zip(scans, preds, gts)]}
+
+
+def variant_table(results: dict, kind: str, threshold: float) -> str:
+    """Markdown table in the form of Tables 3.3 / 3.5: one row per variant, AP (%) per class and the mean.
+
+    Args:
+        results: variant -> the dict of :func:`evaluate_detector`.
+        kind: "mask" (instance segmentation, Table 3.3) or "box" (detection, Table 3.5).
+        threshold: 0.25 or 0.5.
+    """
+    rows = []
+    header = None
+    for variant, result in results.items():
+        table = result[kind]
+        if table is None:
+            continue
+        t = list(table.thresholds).index(threshold)
+        if header is None:
+            header = ["variant"] + list(table.class_names) + ["avg"]
+        cells = ["n/a" if np.isnan(v) else f"{100 * v:.1f}" for v in table.ap[:, t]]
+        mean = table.mean[t]
+        rows.append([variant] + cells + ["n/a" if np.isnan(mean) else f"{100 * mean:.1f}"])
+    if header is None:
+        return ""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
