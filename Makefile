@@ -8,7 +8,7 @@ KERNEL := priors3d
 STAMP := $(VENV)/.priors3d-installed
 RESULTS ?= results
 
-.PHONY: setup test unit notebooks nbval reproduce lab student bench clean-results system-libs kernel
+.PHONY: setup check test unit notebooks nbval reproduce lab student bench clean-results system-libs kernel
 
 setup: system-libs $(STAMP) kernel
 
@@ -41,6 +41,10 @@ $(STAMP): requirements.txt pyproject.toml
 kernel: $(STAMP)
 	@test -f $(VENV)/share/jupyter/kernels/$(KERNEL)/kernel.json || \
 	  $(PY) -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "Python (priors3d)"
+
+# The environment check with the project's own interpreter (the system Python lacks the packages).
+check: setup
+	$(PY) environment_check.py
 
 # Unit tests first, then every notebook through papermill in QUICK mode.
 test: setup

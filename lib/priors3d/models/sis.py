@@ -11,66 +11,16 @@ The model (Fig. 3.2, Table 3.8):
    concatenation; a combine block gives the first feature map (small anchors), one more block with a
    max-pool gives the second, with a larger receptive field (large anchors).
 3. **3D-RPN** (Section 3.5.3, :class:`priors3d.nn.rpn.RegionProposalNetwork`) on both maps, then **3D RoI
-   pooling** to 4 x 4 x 4 and the **classification head** (:class:`priors3d.nn.roi.BoxClassifier`).
+   pooling** to 4 x 4 x 4 and the **classification head** (:class:`priors3d.nn.roi.RoIHead`).
 4. **Mask backbone and head** (Sections 3.5.2, 3.5.4, :class:`priors3d.nn.mask.MaskBackbone`) at full
    resolution on geometry and colour, run on each box's padded window (overlapping windows joined); the
    box's class channel is its mask.
 
-Reductions against Table 3.8, each to fit a 2-core CPU (the structure is kept):
-
-- Voxels are 8 cm instead of 4.69 cm. The detection maps use **stride 2** instead of 4, so a feature cell
-  is 16 cm, close to the dissertation's 4 x 4.69 = 18.8 cm: the second stride-2 convolutions (geo_8,
-  color_6) become stride-1 3x3x3 convolutions.
-- Widths: geometry 16 -> 32 channels (Table: 32 -> 64), colour 16 (64), combine 32 (128), RPN hidden 32
-  (256), classifier 128-128-64 (256-256-128), mask 8 per branch and 16 joint (64; the mask network runs at
-  full resolution on 16 padded box windows per step, so its cost grows with the square of its width). Back-projected
-  features have the 2D encoder's width (64 here, 128 in the dissertation). On this CPU one 3x3x3
-  convolution at 64 channels over a chunk's 28 x 28 x 19 feature map costs about 4 times one at 32
-  (0.39 s against 0.11 s forward and backward, one thread), which is what set the combine width.
-- **BatchNorm** after every convolution of the detection backbone (``batch_norm=True``; Table 3.8 and the
-  public code have none). The public code trains for about 200k steps; our budget is about a thousand, and
-  without normalisation the RPN's box regression barely moves in that time. Measured on the compact
-  dataset, RPN stage only, 300 steps of 2 chunks, Adam 1e-3, 512 anchors, proposal recall at IoU 0.5 on 12
-  validation scans: 0.12 without BatchNorm, 0.51 with it (with amodal boxes: GroupNorm 0.31, BatchNorm 0.42).
-- **512 anchors sampled per scan** for the RPN loss (at most half positive) instead of 64: the box loss
-  sees eight times more positives at no measurable cost; recall at IoU 0.5 rose from 0.12 to 0.22 (300
-  steps, amodal boxes, no BatchNorm).
-- **Positive anchors drawn per box** (``rpn_balance_boxes``; 3D-SIS draws them uniformly): each box gets
-  about the same share of the sampled positives (:func:`priors3d.nn.matching.sample_labels`). A table
-  has about 200 positive anchors and a trash bin 13, so a uniform draw trains the RPN mostly on large
-  objects, and the small ones' anchors score below the thousand kept before NMS. Measured on geo+5views,
-  RPN stage only (250 steps), proposal recall at IoU 0.5 on the 20 validation scans, two seeds: 0.56 and
-  0.76 uniform, 0.71 and 0.81 per box; trash bins 0.00 / 0.24 against 0.12 / 0.47. Full compact
-  schedule, one thread, detection mAP@0.5 test / validation: geo+5views 44.5 / 52.0 uniform, 50.1 / 58.4
-  per box; geo 59.6 / 64.6 and 46.0 / 55.9, where trash bins rose (20.9 -> 64.3 on test) and bathtubs
-  and sofas fell. Single runs of this length differ by several points (see :class:`SISRecipe`).
-- The classifier pools every RoI from the second (last) feature map, as Table 3.8's cls_1 reads the end
-  of the backbone. Its box deltas are scaled by :data:`priors3d.nn.roi.DELTA_WEIGHTS` (Faster R-CNN's
-  target normalisation; the reference has none), without which the refinement barely learns in our
-  schedule.
-- **Test-time NMS**: the RPN keeps its training threshold 0.7 at test and passes 300 proposals to the
-  classifier; the dissertation's test threshold 0.3 is applied per class to the final detections
-  (``detection_nms``), the Faster R-CNN arrangement. With NMS 0.3 on the proposals (64 kept), the
-  objectness ranking alone decided which overlapping proposal survived, and it often kept a worse
-  localised one: on 12 validation scans, proposal recall at IoU 0.5 was 0.51 after NMS 0.3 against 0.70
-  after NMS 0.7 (0.95 over all decoded anchors). Same trained geo model, 20 validation scans: detection
-  mAP@0.5 0.15 with NMS 0.3 on the proposals, 0.22 with this arrangement.
-- **64 RoIs per scan** for the classifier (``cls_batch``; the dissertation: 16). The classifier learns
-  slowest of the three parts, and RoIs are cheap once the backbone has run. Geo+5views, full compact
-  schedule, 20 validation scans: detection mAP@0.5 0.25 with 16, 0.29 with 64; mask mAP@0.5 0.41 and
-  0.51 (geo: 0.33 / 0.32 and 0.20 / 0.27; runs of this length differ by a few points from seed noise).
-- **Classifier background at IoU [0, 0.5)** (``cls_bg_threshold``; the reference: [0, 0.2)), Fast R-CNN's
-  range, so that the classifier learns to reject boxes that overlap an object only loosely. With the
-  reference's range, proposals at IoU 0.2-0.5 are never trained and many pass as detections: they survive
-  the RPN's NMS 0.7 (the reference's test NMS of 0.1 removed them instead). Measured by retraining the
-  classifier of a trained geo+5views model for 200 steps, [0, 0.2) against [0, 0.5): detection mAP@0.5
-  on the validation scans 0.35 / 0.41, on the test scans 0.28 / 0.37.
-- The mask loss weights object voxels 3:1 (``mask_pos_weight``; see :meth:`SIS3D._mask_loss`).
-- Ground-truth boxes are the boxes of the objects' *observed* surface voxels, as ScanNet's annotations
-  are (:func:`priors3d.data.datasets.detection_sample`); the amodal boxes of the complete objects are
-  RevealNet's targets.
-- Anchors: k-means on the training boxes (:func:`priors3d.nn.anchors.kmeans_anchor_sizes`), split at 1 m^3
-  into small and large sets, as Section 3.5.2.
+Every setting is a field of :class:`SISConfig`. The reductions against Table 3.8 (8 cm voxels, stride 2,
+narrower layers, BatchNorm) and the measured decisions behind the settings that differ from the
+dissertation (anchors drawn per box, 64 RoIs per scan, classifier background IoU [0, 0.5), scaled box
+deltas, test-time NMS, mask loss weight, observed-surface boxes) are recorded, with their measurements, in
+``docs/3d-sis.md``.
 """
 
 from __future__ import annotations
@@ -321,13 +271,8 @@ class SIS3D(nn.Module):
         return losses
 
     def _mask_loss(self, sample, color, proposal_boxes, generator) -> torch.Tensor:
-        """BCE of the class channel on boxes with IoU >= mask_iou to an object, plus the objects' own boxes.
-
-        Object voxels are weighted ``mask_pos_weight`` (3) against empty ones: inside a box window the
-        object's surface voxels are the minority, and unweighted BCE leaves the masks far too thin at the
-        0.5 threshold. Measured on the compact dataset (geo variant after 800 steps, then 150 more mask
-        steps): validation mask mAP@0.5 0.12 unweighted, 0.42 with weight 3.
-        """
+        """BCE of the class channel on boxes with IoU >= mask_iou to an object, plus the objects' own boxes,
+        with object voxels weighted ``mask_pos_weight`` against empty ones (``docs/3d-sis.md``)."""
         cfg = self.config
         gt = sample.boxes
         if len(gt) == 0:

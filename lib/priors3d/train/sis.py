@@ -47,16 +47,8 @@ VARIANTS = {"geo": (False, 0), "geo+1view": (True, 1), "geo+3views": (True, 3), 
 class SISRecipe:
     """Steps per stage (rpn, classifier, mask), optimiser and learning rate of a training run.
 
-    The compact schedule gives the RPN 250 steps alone and the RoI classifier 550 (it trains on in the mask
-    stage): the RPN's proposals reach most objects early (recall at IoU 0.5 of 0.70 on validation scans
-    after 300 steps), while the RoI classifier is the slowest part to learn. The mask stage has 250 steps.
-
-    The last ``lr_decay_steps`` steps train at ``lr / 10``, the dissertation's decay (its learning rate is
-    divided by 10 every 100k steps) rescaled to our schedule. Measured on geo+5views (test scans,
-    detection / mask mAP@0.5): (250, 250, 200) at a constant rate 35.7 / 49.6; the same steps with the last
-    100 decayed 42.7 / 42.0 (the masks get only 100 steps at the full rate); (250, 300, 250) with the last
-    100 decayed 53.9 / 54.4, in 13.4 minutes alone with two threads, and 44.5 / 57.3 in the main job, which
-    trains it with one thread (the thread count alone changes the run; the README has the tables).
+    The last ``lr_decay_steps`` steps train at ``lr / 10`` (the dissertation divides its rate by 10 every
+    100k steps; rescaled here). The compact schedule and its measurements are in ``docs/3d-sis.md``.
     """
 
     steps: tuple = (250, 300, 250)
