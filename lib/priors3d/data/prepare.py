@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 from ..geometry.camera import unproject_depth
 from ..geometry.grid import VoxelGrid
 from ..geometry.projection import check_depth_tolerance, voxel_pixels
+from ..validation import check_fraction, check_int, check_positive
 from .scan import Scan
 
 __all__ = [
@@ -81,32 +82,6 @@ MAX_CHUNK_FRAMES = 5
 
 
 # --- validation helpers ---------------------------------------------------------------------------
-def _positive(name: str, value) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}={value!r} must be a positive number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}={value!r} must be a positive finite number")
-    return value
-
-
-def _fraction(name: str, value, low_open: bool = False) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}={value!r} must be a number in [0, 1]") from None
-    if not (0.0 <= value <= 1.0) or (low_open and value == 0.0):
-        raise ValueError(f"{name}={value!r} must lie in {'(0, 1]' if low_open else '[0, 1]'}")
-    return value
-
-
-def _count(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise ValueError(f"{name}={value!r} must be a non-negative integer")
-    return int(value)
-
-
 def _cloud(name: str, points) -> np.ndarray:
     if hasattr(points, "detach"):  # torch tensor
         points = points.detach().cpu().numpy()
@@ -158,7 +133,7 @@ def pair_threshold(voxel_size: float) -> float:
     Returns:
         threshold in metres (float); ``pair_threshold(0.02) == 0.025``.
     """
-    voxel_size = _positive("voxel_size", voxel_size)
+    voxel_size = check_positive("voxel_size", voxel_size)
     return DISSERTATION_PAIR_THRESHOLD_M * voxel_size / DISSERTATION_POINT_SPACING_M
 
 
@@ -187,7 +162,7 @@ def overlap_ratios(points_a, points_b, threshold_m: float) -> tuple[float, float
         clouds have different densities or extents; :func:`frame_pairs` scores a pair with the larger.
     """
     a, b = _cloud("points_a", points_a), _cloud("points_b", points_b)
-    threshold_m = _positive("threshold_m", threshold_m)
+    threshold_m = check_positive("threshold_m", threshold_m)
     ta, tb = cKDTree(a), cKDTree(b)
     ma, _ = _nearest_within(tb, a, threshold_m)
     mb, _ = _nearest_within(ta, b, threshold_m)
@@ -205,7 +180,7 @@ def correspondences(points_a, points_b, threshold_m: float) -> np.ndarray:
         (K, 2) int64 rows ``(index into A, index into B)``, sorted by the A index; K <= Na.
     """
     a, b = _cloud("points_a", points_a), _cloud("points_b", points_b)
-    threshold_m = _positive("threshold_m", threshold_m)
+    threshold_m = check_positive("threshold_m", threshold_m)
     matched, idx = _nearest_within(cKDTree(b), a, threshold_m)
     rows = np.nonzero(matched)[0]
     return np.stack([rows, idx[rows]], 1).astype(np.int64).reshape(-1, 2)
@@ -234,8 +209,8 @@ def frame_pairs(points_per_frame: Sequence, threshold_m: float, min_overlap: flo
         raise ValueError("points_per_frame must be a list (or tuple) of (N_i, 3) arrays, one per frame, "
                          f"got {type(points_per_frame).__name__}")
     clouds = [_cloud(f"points_per_frame[{n}]", p) for n, p in enumerate(points_per_frame)]
-    threshold_m = _positive("threshold_m", threshold_m)
-    min_overlap = _fraction("min_overlap", min_overlap)
+    threshold_m = check_positive("threshold_m", threshold_m)
+    min_overlap = check_fraction("min_overlap", min_overlap)
     trees = [cKDTree(c) for c in clouds]
     lows = [c.min(0) - threshold_m if len(c) else None for c in clouds]
     highs = [c.max(0) + threshold_m if len(c) else None for c in clouds]
@@ -284,7 +259,7 @@ def frame_point_spacing(scan: Scan) -> float:
     for section, key in _POINT_SPACING_KEYS:
         block = meta.get(section)
         if isinstance(block, dict) and block.get(key) is not None:
-            return _positive(f"scan {scan.name!r} meta[{section!r}][{key!r}]", block[key])
+            return check_positive(f"scan {scan.name!r} meta[{section!r}][{key!r}]", block[key])
     raise ValueError(f"scan {scan.name!r} records no point spacing of its frame clouds (expected "
                      "meta['config']['point_voxel_size'] or meta['settings']['point_voxel_size']); pass "
                      "threshold_m, e.g. pair_threshold(<downsampling cell in metres>)")
@@ -396,7 +371,7 @@ def select_frames(scan: Scan, voxel_mask, max_frames: int = MAX_CHUNK_FRAMES,
         (K,) int64 frame indices in the order they were picked (most informative first), K <= max_frames;
         empty when the mask is empty or no frame sees it.
     """
-    max_frames = _count("max_frames", max_frames)
+    max_frames = check_int("max_frames", max_frames, 0)
     return _greedy(coverage_matrix(scan, voxel_mask, depth_tolerance), max_frames)
 
 
@@ -438,8 +413,8 @@ def make_chunk(scan: Scan, start, stop, min_fraction: float = 0.5, max_frames: i
     """
     if not isinstance(scan, Scan):
         raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
-    max_frames = _count("max_frames", max_frames)
-    _fraction("min_fraction", min_fraction, low_open=True)
+    max_frames = check_int("max_frames", max_frames, 0)
+    check_fraction("min_fraction", min_fraction, low_open=True)
     chunk = scan.crop(start, stop, min_fraction=min_fraction)
     target, kind = _chunk_target(chunk)
     frames = select_frames(chunk, target, max_frames, depth_tolerance)
@@ -577,7 +552,7 @@ def frame_semantic_labels(scan: Scan, frames=None, fill_voxels: float = LABEL_FI
     """
     if not isinstance(scan, Scan):
         raise ValueError(f"scan must be a Scan, got {type(scan).__name__}")
-    fill_voxels = float(fill_voxels) if fill_voxels == 0 else _positive("fill_voxels", fill_voxels)
+    fill_voxels = float(fill_voxels) if fill_voxels == 0 else check_positive("fill_voxels", fill_voxels)
     N, H, W = scan.depth.shape
     if frames is None:
         frames = np.arange(N)

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..validation import check_int
+
 __all__ = ["confusion_matrix", "semantic_iou", "mean_iou", "pixel_accuracy"]
 
 
@@ -31,12 +33,6 @@ def _labels(name: str, values):
     return arr.reshape(-1).astype(np.int64), arr.shape
 
 
-def _count(name: str, value, low: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-    return int(value)
-
-
 def confusion_matrix(pred, gt, num_classes: int, ignore_index: int | None = 0) -> np.ndarray:
     """Counts of (true class, predicted class) pairs over all elements.
 
@@ -49,7 +45,7 @@ def confusion_matrix(pred, gt, num_classes: int, ignore_index: int | None = 0) -
         (C, C) int64 numpy array ``conf``; ``conf[i, j]`` = elements of true class i predicted as j
         (rows are the ground truth).
     """
-    num_classes = _count("num_classes", num_classes)
+    num_classes = check_int("num_classes", num_classes, 1)
     (p, p_shape), (g, g_shape) = _labels("pred", pred), _labels("gt", gt)
     if p_shape != g_shape:
         raise ValueError(f"pred and gt must have the same shape, got {p_shape} and {g_shape}")

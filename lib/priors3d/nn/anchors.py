@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from ..geometry.boxes import box_iou, boxes_from_centers_sizes
+from ..validation import check_int
 
 __all__ = ["shape_iou", "kmeans_anchor_sizes", "anchor_coverage", "SPLIT_RULES", "split_anchor_sizes", "AnchorGenerator"]
 
@@ -89,8 +90,7 @@ def kmeans_anchor_sizes(sizes, k: int, seed: int = 0, iterations: int = 100, n_i
     """
     sizes = _as_sizes(sizes, "sizes")
     for name, value in (("k", k), ("iterations", iterations), ("n_init", n_init)):
-        if int(value) != value or value < 1:
-            raise ValueError(f"{name}={value!r} must be a positive integer")
+        check_int(name, value, 1)
     distinct = len(np.unique(sizes, axis=0))
     if distinct < k:
         raise ValueError(f"k={k} anchors need at least {k} distinct box sizes, got {distinct}")

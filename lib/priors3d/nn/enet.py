@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..validation import check_int
+
 __all__ = [
     "COLOUR_MEAN",
     "COLOUR_STD",
@@ -147,12 +149,6 @@ class Bottleneck(nn.Module):
         return self.act(shortcut + self.extension(x))
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name}={value!r} must be a positive integer")
-    return value
-
-
 class ENetEncoder(nn.Module):
     """ENet-style encoder with a 1x1 segmentation classifier (Section 3.5.1; reference 1.13).
 
@@ -174,8 +170,8 @@ class ENetEncoder(nn.Module):
     def __init__(self, in_channels: int = 3, widths=DEFAULT_WIDTHS, num_classes: int = 11,
                  stage1_blocks: int = 2, stage2=DEFAULT_STAGE2, dropout=(0.01, 0.1)):
         super().__init__()
-        in_channels = _positive_int("in_channels", in_channels)
-        num_classes = _positive_int("num_classes", num_classes)
+        in_channels = check_int("in_channels", in_channels, 1)
+        num_classes = check_int("num_classes", num_classes, 1)
         widths = tuple(widths)
         if len(widths) != 3 or not all(isinstance(w, int) and not isinstance(w, bool) for w in widths) \
                 or not in_channels < widths[0] <= widths[1] <= widths[2]:

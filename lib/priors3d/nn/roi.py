@@ -226,9 +226,8 @@ class BoxClassifier(nn.Module):
     ):
         super().__init__()
         for name, value in (("in_channels", in_channels), ("pooled_size", pooled_size), ("num_classes", num_classes)):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name}={value!r} must be a positive integer")
-        if len(hidden) < 1 or any(int(h) != h or h < 1 for h in hidden):
+            check_int(name, value, 1)
+        if len(hidden) < 1 or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden):
             raise ValueError(f"hidden={hidden!r} must be one or more positive integers")
         self.in_channels, self.pooled_size, self.num_classes = int(in_channels), int(pooled_size), int(num_classes)
         widths = [self.in_channels * self.pooled_size**3, *(int(h) for h in hidden)]

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..geometry.boxes import BoxCoder, box_iou, clip_boxes, nms_3d
+from ..validation import check_int
 from .anchors import AnchorGenerator
 from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, sample_labels
 
@@ -39,8 +40,7 @@ class RPNHead(nn.Module):
     def __init__(self, in_channels: int, num_anchors: int, hidden_channels: int):
         super().__init__()
         for name, value in (("in_channels", in_channels), ("num_anchors", num_anchors), ("hidden_channels", hidden_channels)):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name}={value!r} must be a positive integer")
+            check_int(name, value, 1)
         self.num_anchors = int(num_anchors)
         self.conv = nn.Conv3d(in_channels, hidden_channels, 3, padding=1)
         self.cls = nn.Conv3d(hidden_channels, 2 * num_anchors, 1)
@@ -144,8 +144,7 @@ class RegionProposalNetwork(nn.Module):
             ("pre_nms_test", pre_nms_test),
             ("post_nms_test", post_nms_test),
         ):
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name}={value!r} must be a positive integer")
+            check_int(name, value, 1)
         if not smooth_l1_beta >= 0:
             raise ValueError(f"smooth_l1_beta={smooth_l1_beta!r} must be >= 0")
         self.anchor_generator = AnchorGenerator(anchor_sizes, stride)

@@ -74,6 +74,7 @@ import trimesh
 
 from ..classes import THING_NAMES, class_by_name
 from ..io import check_keys
+from ..validation import check_in_range, check_positive
 from .furniture import FurnitureSpec, build_furniture, sample_furniture
 
 __all__ = [
@@ -175,12 +176,6 @@ def _check_rgb(value, name: str) -> tuple[int, int, int]:
     return tuple(int(c) for c in value)
 
 
-def _check_positive(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}={value!r} must be a finite positive number of metres")
-    return float(value)
-
-
 @dataclass
 class SceneSpec:
     """Everything needed to rebuild one room exactly; JSON-serialisable.
@@ -204,8 +199,8 @@ class SceneSpec:
     def __post_init__(self):
         if not isinstance(self.size, (list, tuple, np.ndarray)) or len(self.size) != 2:
             raise ValueError(f"size={self.size!r} must be two numbers (sx, sy) in metres")
-        self.size = (_check_positive(self.size[0], "size[0]"), _check_positive(self.size[1], "size[1]"))
-        self.height = _check_positive(self.height, "height")
+        self.size = (check_positive("size[0]", self.size[0], "metres"), check_positive("size[1]", self.size[1], "metres"))
+        self.height = check_positive("height", self.height, "metres")
         self.floor_colour = _check_rgb(self.floor_colour, "floor_colour")
         self.wall_colour = _check_rgb(self.wall_colour, "wall_colour")
         if not isinstance(self.objects, (list, tuple)):
@@ -541,13 +536,6 @@ def _check_num_objects(num_objects) -> tuple[int, int]:
     return int(num_objects[0]), int(num_objects[1])
 
 
-def _check_in_range(value, name: str, bounds) -> float:
-    lo, hi = bounds
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not lo <= value <= hi:
-        raise ValueError(f"{name}={value!r} must be a number of metres in [{lo}, {hi}]")
-    return float(value)
-
-
 def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=None,
                 max_attempts: int = 20) -> SceneSpec:
     """Draw a furnished rectangular room by the rules of the module docstring.
@@ -576,10 +564,10 @@ def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=No
     if size is not None:
         if not isinstance(size, (tuple, list, np.ndarray)) or len(size) != 2:
             raise ValueError(f"size={size!r} must be a pair (sx, sy) of metres in {list(ROOM_SIZE_RANGE)}")
-        size = (_check_in_range(size[0], "size[0]", ROOM_SIZE_RANGE),
-                _check_in_range(size[1], "size[1]", ROOM_SIZE_RANGE))
+        size = (check_in_range("size[0]", size[0], *ROOM_SIZE_RANGE, unit="metres"),
+                check_in_range("size[1]", size[1], *ROOM_SIZE_RANGE, unit="metres"))
     if height is not None:
-        height = _check_in_range(height, "height", WALL_HEIGHT_RANGE)
+        height = check_in_range("height", height, *WALL_HEIGHT_RANGE, unit="metres")
     if classes is None:
         classes = set(THING_NAMES)
     else:
