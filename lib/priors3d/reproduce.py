@@ -17,7 +17,8 @@ in its ``.source_digest``), the old scans are deleted first, because the generat
 different ones.
 
 Resumable: ``results/steps.json`` records, per finished step, a fingerprint of its inputs (the
-notebook or settings, the library's source, the mode). A later run skips a step whose fingerprint is
+notebook or settings, the library's source, the mode), and the fingerprint of a step that started but
+did not finish, whose trainers then continue their checkpoints. A later run skips a step whose fingerprint is
 unchanged and whose outputs are still there, and redoes the rest. Every file is written atomically,
 so an interrupted run leaves either a finished output or none.
 """
@@ -49,12 +50,17 @@ REPO_DIR = LIB_DIR.parents[1]
 
 @dataclass
 class Step:
-    """One unit of the pipeline: ``run()`` writes ``outputs``; ``inputs`` fingerprint it."""
+    """One unit of the pipeline: ``run(resume)`` writes ``outputs``; ``inputs`` fingerprint it.
+
+    ``resume`` is True when the step's previous attempt had the same fingerprint and did not finish (it was
+    interrupted or failed): the trainers then continue their checkpoints. Otherwise they start afresh,
+    replacing models that earlier code or data made.
+    """
 
     name: str
     inputs: list
     outputs: list[Path]
-    run: Callable[[], None]
+    run: Callable[[bool], None]
 
 
 def _library_digest() -> str:
@@ -85,7 +91,7 @@ def _notebook_step(notebook: Path, out: Path, quick: bool, data_dir: Path | None
     source = notebook.read_text()
     extra = {k: v for k, v in _result_parameters(out, data_dir).items() if k in source}
 
-    def run():
+    def run(resume: bool):
         import papermill
 
         executed.parent.mkdir(parents=True, exist_ok=True)
@@ -108,7 +114,7 @@ def _bench_step(out: Path, quick: bool) -> Step:
     result = out / "bench_fusion.json"
     settings = dict(num_frames=20, rounds=1) if quick else dict(num_frames=100, rounds=3)
 
-    def run():
+    def run(resume: bool):
         from .benchmark.fusion import run_fusion_benchmark
 
         write_json(result, run_fusion_benchmark(profile=True, progress=False, **settings))
@@ -127,7 +133,7 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
     record = data_dir / DATASET_FILE
     settings = {"preset": preset, "config": PRESETS[preset].to_dict(), "seed": DATA_SEED, "counts": counts}
 
-    def run():
+    def run(resume: bool):
         from .synth.dataset import generate_dataset
 
         digest = _library_digest()
@@ -151,12 +157,13 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
 PARALLEL_TRAININGS = 2
 
 
-def _train_variants(data_dir: Path, models: Path, recipe: str, variants) -> None:
+def _train_variants(data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
     """``python -m priors3d train sis`` for each variant, ``PARALLEL_TRAININGS`` at a time.
 
     ``variants`` come cheapest first (as :data:`priors3d.train.sis.VARIANTS`: more views cost more), and
     start in reverse order, so the longest runs do not finish last.
-    Each run resumes from its checkpoint and logs to ``models/sis_<variant>_train.log``; a failed run
+    Each run resumes from its checkpoint when ``resume`` (else starts afresh, ``--force``) and logs to
+    ``models/sis_<variant>_train.log``; a failed run
     raises with the path of its log once the others have finished.
     """
     import subprocess
@@ -168,7 +175,7 @@ def _train_variants(data_dir: Path, models: Path, recipe: str, variants) -> None
 
     def train(variant: str) -> str | None:
         command = [sys.executable, "-m", "priors3d", "train", "sis", "--preset", recipe, "--data-dir", str(data_dir),
-                   "--out", str(models), "--variant", variant, "--resume", "--no-progress"]
+                   "--out", str(models), "--variant", variant, "--resume" if resume else "--force", "--no-progress"]
         log = models / f"sis_{variant}_train.log"
         with open(log, "w") as handle:
             code = subprocess.run(command, env=env, stdout=handle, stderr=subprocess.STDOUT).returncode
@@ -189,19 +196,19 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
     recipe = "quick" if quick else "compact"
     enet_steps = 3 if quick else None
 
-    def train_enet_step():
+    def train_enet_step(resume: bool):
         from .train.enet import train_enet
 
         kwargs = {} if enet_steps is None else {"steps": enet_steps, "batch_size": 4}
-        train_enet(data_dir, models, resume=True, progress=False, **kwargs)
+        train_enet(data_dir, models, resume=resume, overwrite=not resume, progress=False, **kwargs)
 
     steps = [Step("train enet", [{"recipe": recipe, "steps": enet_steps}], [models / "enet.pt"], train_enet_step)]
     variants = tuple(VARIANTS)
     steps.append(Step("train sis", [{"recipe": recipe, "variants": variants, "parallel": PARALLEL_TRAININGS}],
                       [models / f"sis_{v}.pt" for v in variants],
-                      lambda: _train_variants(data_dir, models, recipe, variants)))
+                      lambda resume: _train_variants(data_dir, models, recipe, variants, resume)))
 
-    def eval_step():
+    def eval_step(resume: bool):
         from .train.sis import evaluate_variants
 
         evaluate_variants(data_dir, models, sis_out, tuple(VARIANTS), progress=False)
@@ -215,7 +222,7 @@ def _backprojection_step(out: Path, quick: bool, data_dir: Path | None = None) -
     result = out / "bench_backprojection.json"
     settings = {"rounds": 1 if quick else 3}
 
-    def run():
+    def run(resume: bool):
         from .benchmark.backprojection import run_backprojection_benchmark
 
         write_json(result, run_backprojection_benchmark(data_dir=data_dir, **settings))
@@ -264,13 +271,15 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
         if not force and done.get("fingerprint") == fingerprint and all(p.exists() for p in step.outputs):
             bar.write(f"skip  {step.name} (done, inputs unchanged)")
             continue
+        resume = not force and done.get("started") == fingerprint and "fingerprint" not in done
+        state[step.name] = {"started": fingerprint}
+        write_json(state_path, state)
         start = time.perf_counter()
         try:
-            step.run()
+            step.run(resume)
         except Exception:
             failures.append(step.name)
             bar.write(f"FAIL  {step.name}\n{traceback.format_exc(limit=3)}")
-            state.pop(step.name, None)
         else:
             seconds = time.perf_counter() - start
             state[step.name] = {"fingerprint": fingerprint, "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -378,7 +387,8 @@ def render_report(metrics: dict) -> str:
         "| step | seconds | finished |",
         "| --- | ---: | --- |",
     ]
-    steps = sorted(metrics["steps"].items(), key=lambda item: item[1]["finished"])
+    steps = sorted(((name, s) for name, s in metrics["steps"].items() if "finished" in s),
+                   key=lambda item: item[1]["finished"])
     lines += [f"| {name} | {s['seconds']} | {s['finished']} |" for name, s in steps]
     data = metrics.get("dataset")
     if data and data.get("scans"):

@@ -123,21 +123,23 @@ def test_read_json_names_a_corrupt_file(tmp_path):
 
 
 def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkeypatch):
-    calls = []
+    calls, resumed = [], []
     knob = {"value": 1}
 
     def fake_steps(out, quick):
         def make(name, value):
             target = out / f"{name}.txt"
 
-            def run():
+            def run(resume):
                 calls.append(name)
+                resumed.append(resume)
                 target.write_text(str(value))
 
             return rep.Step(name, [{"value": value}], [target], run)
 
-        def failing():
+        def failing(resume):
             calls.append("boom")
+            resumed.append(resume)
             raise RuntimeError("step failed")
 
         return [make("a", 1), make("b", knob["value"]), rep.Step("boom", [], [out / "never"], failing)]
@@ -148,13 +150,16 @@ def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkey
     assert calls == ["a", "b", "boom"]
     assert rep.reproduce(tmp_path) == 1
     assert calls == ["a", "b", "boom", "boom"]  # a and b skipped, the failed step retried
+    assert resumed == [False, False, False, True]  # the retry continues the same step's partial work
     knob["value"] = 2
     (tmp_path / "a.txt").unlink()
     rep.reproduce(tmp_path)
     assert calls[4:] == ["a", "b", "boom"]  # a's output vanished, b's inputs changed
+    assert resumed[4:] == [False, False, True]  # a and b start afresh (their trainers would --force)
     report = (tmp_path / "REPORT.md").read_text()
     assert "| a |" in report and "| boom |" not in report
-    assert set(read_json(tmp_path / "metrics.json")["steps"]) == {"a", "b"}
+    steps = read_json(tmp_path / "metrics.json")["steps"]
+    assert {name for name, s in steps.items() if "finished" in s} == {"a", "b"} and set(steps["boom"]) == {"started"}
 
 
 def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
