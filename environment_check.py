@@ -3,7 +3,14 @@
 
 Usage::
 
+    make check                      (runs .venv/bin/python environment_check.py)
     python environment_check.py [--json] [--repo PATH]
+
+Started by another interpreter than the checkout's own virtual environment (say the system
+``python3``, which lacks the packages) while a ``.venv`` exists beside this script, the script re-runs
+itself with ``.venv/bin/python`` and the same arguments (``os.execv``) and says so in one line (on
+stderr with ``--json``, so that stdout stays one JSON document). Without a ``.venv`` it checks the
+interpreter that started it.
 
 Each check returns one :class:`Result` (name, status, detail, fix). The statuses are
 
@@ -57,6 +64,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 OK, WARN, FAIL = "OK", "WARN", "FAIL"
+#: Set in the environment of the re-run in .venv (so that a .venv that is not one cannot loop).
+RERUN_ENV = "PRIORS3D_ENV_CHECK_RERUN"
 MIN_PYTHON = (3, 11)
 KERNEL_NAME = "priors3d"
 RENDER_TIMEOUT_S = 90
@@ -632,6 +641,43 @@ def _stdout_to_stderr():
             os.close(saved)
 
 
+def checkout_venv_python(script=__file__):
+    """``.venv/bin/python`` beside ``script`` when it exists and is not the running interpreter, else None."""
+    venv = Path(script).resolve().parent / ".venv"
+    python = venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+    if not (python.is_file() and os.access(python, os.X_OK)):
+        return None
+    try:
+        if Path(sys.prefix).resolve() == venv.resolve():
+            return None
+    except OSError:
+        return None
+    return python
+
+
+def rerun_in_checkout_venv(argv, script=__file__) -> None:
+    """Replace this process by ``.venv/bin/python script *argv`` when :func:`checkout_venv_python` finds
+    one, after one line that says so (stdout; stderr with ``--json``). Returns, having done nothing,
+    when there is no such ``.venv``, on the re-run itself, or when the exec fails (then this
+    interpreter is checked, as before)."""
+    python = checkout_venv_python(script)
+    if python is None or os.environ.get(RERUN_ENV):
+        return
+    stream = sys.stderr if "--json" in argv else sys.stdout
+    print(f"environment_check: {sys.executable} is not this checkout's virtual environment; re-running with "
+          f"{python} (next time type `make check` in {python.parent.parent.parent}, which runs "
+          ".venv/bin/python environment_check.py)", file=stream, flush=True)
+    with contextlib.suppress(Exception):
+        sys.stderr.flush()
+    os.environ[RERUN_ENV] = "1"
+    try:
+        os.execv(str(python), [str(python), str(Path(script).resolve()), *argv])
+    except OSError as exc:
+        os.environ.pop(RERUN_ENV, None)
+        print(f"environment_check: cannot start {python} ({_one_line(exc)}); checking {sys.executable} "
+              "instead", file=stream, flush=True)
+
+
 def main(argv=None) -> int:
     """Command line entry point; returns the exit status (0 ready, 1 something FAILs, 2 usage)."""
     parser = argparse.ArgumentParser(description="Check that this machine can run priors3d; print fixes.")
@@ -649,10 +695,12 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps({"ok": ok, "repo": str(repo), "checks": [asdict(r) for r in results]}, indent=2))
     else:
-        print(f"priors3d environment check ({repo})\n")
+        print(f"priors3d environment check ({repo}) of Python at {sys.executable}; `make check` runs it with "
+              "the checkout's .venv\n")
         print(format_table(results))
     return 0 if ok else 1
 
 
 if __name__ == "__main__":
+    rerun_in_checkout_venv(sys.argv[1:])
     sys.exit(main())

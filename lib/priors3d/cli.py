@@ -110,13 +110,44 @@ def _make_sample(args) -> int:
 
 
 def _make_data(args) -> int:
-    from .synth.dataset import format_summary, generate_dataset
+    import os
+    import shlex
+    import shutil
 
+    def python_command() -> str:
+        # How to start this interpreter from the current folder: a path inside it (.venv/bin/python),
+        # `python` when that is this interpreter on PATH, else its absolute path.
+        exe = os.path.abspath(sys.executable or "python")
+        relative = os.path.relpath(exe)
+        if not relative.startswith(os.pardir):
+            return relative if os.sep in relative else os.path.join(os.curdir, relative)
+        on_path = shutil.which("python")
+        return "python" if on_path and os.path.abspath(on_path) == exe else exe
+
+    # This very command line, shell-quoted: what resumes an interrupted run.
+    argv = [python_command(), "-m", "priors3d", "make-data", "--preset", str(args.preset), "--out", str(args.out),
+            "--seed", str(args.seed), "--workers", str(args.workers)]
+    argv += ["--counts", str(args.counts)] if args.counts is not None else []
+    argv += ["--no-progress"] if args.no_progress else []
+    argv += ["--force"] if args.force else []
+    command = shlex.join(argv)
+    try:
+        from .synth.dataset import DatasetMismatchError, format_summary, generate_dataset
+    except KeyboardInterrupt:
+        print("interrupted before make-data started; nothing was written", file=sys.stderr)
+        return 130
     try:
         summary = generate_dataset(args.out, preset=args.preset, seed=args.seed, counts=args.counts,
-                                   workers=args.workers, progress=not args.no_progress)
+                                   workers=args.workers, progress=not args.no_progress, overwrite=args.force)
+    except KeyboardInterrupt as exc:  # GenerationInterrupted says how many scans are done
+        done, total = getattr(exc, "done", None), getattr(exc, "total", None)
+        count = f"{done} of {total} scans are done" if done is not None else "the finished scans are kept"
+        print(f"interrupted: {count} in {args.out}; resume with: {command}", file=sys.stderr)
+        return 130
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        if isinstance(exc, DatasetMismatchError):
+            print(f"to rebuild it with these settings, type: {command} --force", file=sys.stderr)
         return 2
     print(format_summary(summary, args.out))
     return 0
@@ -289,6 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     data.add_argument("--counts", default=None, help="scans per split as train,val,test (default: the preset's)")
     data.add_argument("--no-progress", action="store_true", help="no progress bar")
+    data.add_argument("--force", action="store_true",
+                      help="rebuild every scan, also over a dataset made with another preset or seed "
+                           "(overwrite=True); a folder of other files is never written into")
     data.set_defaults(run=_make_data)
 
     train = sub.add_parser("train", help="train a model on a make-data dataset (resumable)")

@@ -14,12 +14,25 @@ For every voxel centre ``p`` and a frame with depth map ``D``, intrinsics ``K`` 
 Voxels in front of the surface beyond the truncation receive ``+trunc``: observed free space.
 Unobserved voxels have ``weight == 0`` (their ``tsdf`` is ``+trunc`` and means nothing).
 
+Inputs that are accepted but are probably a mistake raise a :class:`FusionInputWarning` (once per
+volume and kind, so a long sequence of such frames gives one warning, not hundreds):
+
+- depth whose median over the valid pixels exceeds :data:`MAX_MEDIAN_DEPTH_M` (20 m, beyond any
+  indoor sensor): float millimetres, to be divided by 1000 (uint16 millimetres are refused outright);
+- a frame with valid depth that updates no voxel: it sees nothing of the grid, most often because a
+  world-to-camera pose was passed where the camera-to-world pose belongs.
+
+A frame without any valid depth pixel changes nothing and warns nothing (a sensor drop-out is normal).
+Float colour outside [0, 1] (e.g. float images in 0..255) raises ValueError.
+
 The work is vectorised in torch over the voxels of the frame's view frustum: the voxels that can be
 updated lie between the camera centre and the farthest measured depth plus the truncation, so only
 the grid's intersection with that frustum's bounding box is visited.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import torch
@@ -28,7 +41,19 @@ import trimesh
 from .geometry import VoxelGrid, check_intrinsics, check_pose, invert_pose
 from .representations import marching_cubes
 
-__all__ = ["TSDFVolume"]
+__all__ = ["TSDFVolume", "FusionInputWarning", "MAX_MEDIAN_DEPTH_M"]
+
+#: Median valid depth (metres) above which a frame's depth is taken for millimetres or another unit:
+#: indoor RGB-D sensors measure up to about 10 m.
+MAX_MEDIAN_DEPTH_M = 20.0
+
+#: Float colour may exceed [0, 1] by this much (rounding) before it is refused.
+_COLOR_TOLERANCE = 1e-3
+
+
+class FusionInputWarning(UserWarning):
+    """A frame :meth:`TSDFVolume.integrate` accepts but that is probably wrong (depth that looks like
+    millimetres, a frame that updates no voxel: likely a world-to-camera pose)."""
 
 
 class TSDFVolume:
@@ -58,6 +83,7 @@ class TSDFVolume:
         self.weight = torch.zeros(grid.shape, dtype=torch.float32, device=self.device)
         self.color = torch.zeros((*grid.shape, 3), dtype=torch.float32, device=self.device) if color else None
         self.frames_integrated = 0
+        self._warned = set()  # the kinds of FusionInputWarning this volume has already given
 
     @property
     def observed(self) -> torch.Tensor:
@@ -77,6 +103,13 @@ class TSDFVolume:
                 colour.
         Returns:
             The number of voxels updated by this frame.
+        Raises:
+            ValueError / TypeError naming the argument for a wrong shape or dtype, an invalid ``K`` or
+            pose, or float colour outside [0, 1].
+        Warns:
+            :class:`FusionInputWarning` for depth that looks like millimetres (median valid depth above
+            :data:`MAX_MEDIAN_DEPTH_M`) and for a frame with valid depth that updates no voxel (a
+            world-to-camera pose passed as ``cam_to_world``?), once per volume and kind.
         """
         depth_t = self._check_depth(depth)
         K = check_intrinsics(K, "K")
@@ -84,8 +117,17 @@ class TSDFVolume:
         color_t = self._check_color(color, depth_t.shape)
         height, width = depth_t.shape
 
-        window = self._frustum_window(depth_t, K, cam_to_world)
+        far = float(depth_t.max())
+        if far > MAX_MEDIAN_DEPTH_M:  # cheap test first: only then the median
+            median = float(depth_t[depth_t > 0].median())
+            if median > MAX_MEDIAN_DEPTH_M:
+                self._warn("units", f"depth has a median of {median:g} over its valid pixels; read as metres "
+                                    f"that is far beyond any indoor range (> {MAX_MEDIAN_DEPTH_M:g} m). Depth "
+                                    "must be in metres: convert float millimetres with depth / 1000")
+        window = self._frustum_window(far, depth_t.shape, K, cam_to_world) if far > 0 else None
         if window is None:
+            if far > 0:
+                self._warn("nothing seen", _nothing_seen("its view frustum misses the grid"))
             self.frames_integrated += 1
             return 0
         start, stop = window
@@ -103,6 +145,9 @@ class TSDFVolume:
             *centres, proj, depth_t.reshape(-1), self.tsdf[win], self.weight[win],
             color_win, None if color_t is None else color_t.reshape(-1, 3), width, height, vs, self.trunc,
         )
+        if int(updated) == 0:
+            self._warn("nothing seen", _nothing_seen("no voxel of the grid lies in front of (or within the "
+                                                     "truncation behind) its measured surface"))
         self.frames_integrated += 1
         return int(updated)
 
@@ -111,6 +156,15 @@ class TSDFVolume:
         return marching_cubes(self.tsdf, self.grid, level=0.0, valid=self.observed, colors=self.color)
 
     # --- helpers ------------------------------------------------------------------------------
+    def _warn(self, kind: str, message: str) -> None:
+        """Give a :class:`FusionInputWarning` of ``kind`` unless this volume already gave one."""
+        if kind in self._warned:
+            return
+        self._warned.add(kind)
+        # stacklevel: _warn, integrate, torch.no_grad's wrapper, then the caller of integrate
+        warnings.warn(f"{message} (frame {self.frames_integrated}; further such frames of this volume are "
+                      "not reported)", FusionInputWarning, stacklevel=4)
+
     def _check_depth(self, depth) -> torch.Tensor:
         depth_t = torch.as_tensor(depth, device=self.device)
         if depth_t.ndim != 2:
@@ -134,16 +188,23 @@ class TSDFVolume:
             raise ValueError(f"color must have shape {(*hw, 3)} to match depth, got {tuple(color_t.shape)}")
         if color_t.dtype == torch.uint8:
             return color_t.to(torch.float32) / 255.0
-        return color_t.to(torch.float32)
+        if not color_t.is_floating_point():
+            raise TypeError(f"color must be uint8 in [0, 255] or float in [0, 1], got dtype {color_t.dtype}")
+        color_t = color_t.to(torch.float32)
+        if color_t.numel():
+            low, high = float(color_t.min()), float(color_t.max())
+            if low < -_COLOR_TOLERANCE or high > 1.0 + _COLOR_TOLERANCE:
+                hint = " (0..255 floats: pass color / 255, or the uint8 image)" if high > 1.0 else ""
+                raise ValueError(f"color holds float values in [{low:g}, {high:g}]; float colour must lie in "
+                                 f"[0, 1] (or pass uint8 in [0, 255]){hint}")
+        return color_t
 
-    def _frustum_window(self, depth_t: torch.Tensor, K: np.ndarray, cam_to_world: np.ndarray):
+    def _frustum_window(self, far: float, hw, K: np.ndarray, cam_to_world: np.ndarray):
         """Index window [start, stop) of the grid inside the bounding box of the view frustum that
-        ends at the farthest valid depth plus the truncation; None when the frame sees nothing."""
-        far = float(depth_t.max())
-        if far <= 0:
-            return None
+        ends at the farthest valid depth ``far`` (> 0, metres) plus the truncation, for an image of
+        ``hw`` = (H, W) pixels; None when the box misses the grid."""
         far += self.trunc * self.grid.voxel_size
-        height, width = depth_t.shape
+        height, width = hw
         corners_px = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [-0.5, height - 0.5], [width - 0.5, height - 0.5]])
         rays = np.stack([(corners_px[:, 0] - K[0, 2]) / K[0, 0], (corners_px[:, 1] - K[1, 2]) / K[1, 1], np.ones(4)], 1)
         pts_cam = np.concatenate([np.zeros((1, 3)), rays * far], 0)
@@ -152,6 +213,13 @@ class TSDFVolume:
         if (stop <= start).any():
             return None
         return start, stop
+
+
+def _nothing_seen(why: str) -> str:
+    return (f"this frame has valid depth but updated 0 voxels: {why}. The likely cause is a world-to-camera "
+            "pose: cam_to_world must be the camera-to-world pose (the camera's position is cam_to_world[:3, 3]); "
+            "if you hold world_to_cam, pass priors3d.geometry.invert_pose(world_to_cam). Otherwise the grid "
+            "does not cover what this camera sees")
 
 
 def fuse_window(c0, c1, c2, proj, depth, tsdf, weight, color, rgb, width: int, height: int, voxel_size: float, trunc: float):

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+
 import pytest
 
 from priors3d import cli
@@ -9,7 +16,9 @@ from priors3d.classes import CLASSES
 from priors3d.data.scan import is_valid_scan, load_scan, sidecar_path
 from priors3d.io import read_json, sha256_file
 from priors3d.data.datasets import SPLITS
-from priors3d.synth.dataset import format_summary, generate_dataset, parse_counts, scan_seeds
+from priors3d.synth import dataset as dataset_mod
+from priors3d.synth.dataset import (DatasetMismatchError, ForeignFolderError, GenerationInterrupted, format_summary,
+                                    generate_dataset, parse_counts, scan_seeds)
 
 COUNTS = (2, 1, 1)
 NAMES = {"train": ["train_0000", "train_0001"], "val": ["val_0000"], "test": ["test_0000"]}
@@ -120,3 +129,136 @@ def test_cli_make_data_prints_the_summary(tiny, capsys):
     assert "scans" in printed and "bookshelf" in printed and "skipped 4" in printed
     assert cli.main(["make-data", "--preset", "tiny", "--out", str(out), "--counts", "1,2"]) == 2
     assert "counts" in capsys.readouterr().err
+
+
+# --- other people's folders, other settings -----------------------------------------------------------
+def _user_folder(root):
+    """A folder of someone else's files whose names collide with the generator's."""
+    files = {"dataset.json": b'{"mine": true}\n', "notes.txt": b"my notes\n",
+             "train/train_0000.npz": b"my own archive", "train/train_0000.json": b'{"labels": [1, 2]}'}
+    for name, content in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(content)
+    return files
+
+
+@pytest.mark.parametrize("keep", [None, ("train/train_0000.npz", "train/train_0000.json"), ("notes.txt",)])
+def test_a_foreign_non_empty_folder_is_refused_and_left_as_it_was(tmp_path, capsys, keep):
+    out = tmp_path / "mine"
+    files = _user_folder(out)
+    if keep is not None:  # a folder with only some of these files is just as foreign
+        for name in set(files) - set(keep):
+            (out / name).unlink()
+        files = {k: v for k, v in files.items() if k in keep}
+    before = sorted(p.relative_to(out).as_posix() for p in out.rglob("*"))
+    for overwrite in (False, True):  # --force does not apply to other people's files
+        with pytest.raises(ForeignFolderError, match=r"mine.*not empty.*new or empty folder"):
+            generate_dataset(out, preset="tiny", seed=0, counts=(1, 1, 0), workers=1, progress=False,
+                             overwrite=overwrite)
+    assert cli.main(["make-data", "--preset", "tiny", "--out", str(out), "--counts", "1,0,0", "--workers", "1",
+                     "--no-progress", "--force"]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "new or empty folder for --out" in err and sorted(files)[0] in err
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == before  # nothing made, nothing lost
+    assert {name: (out / name).read_bytes() for name in files} == files
+
+
+def test_hidden_files_and_an_interrupted_first_run_are_not_foreign(tiny, tmp_path):
+    src, _ = tiny
+    out = tmp_path / "d"
+    (out / "train").mkdir(parents=True)
+    (out / ".source_digest").write_text("abc\n")  # hidden entries (stamps, temporary files) are ignored
+    for name in ("train_0000.npz", "train_0000.json"):  # a scan of ours, no dataset.json yet
+        (out / "train" / name).write_bytes((src / "train" / name).read_bytes())
+    summary = generate_dataset(out, preset="tiny", seed=0, counts=(2, 0, 0), workers=1, progress=False)
+    assert summary["run"]["skipped"] == 1 and summary["run"]["built"] == 1
+    assert sha256_file(out / "train" / "train_0001.npz") == sha256_file(src / "train" / "train_0001.npz")
+
+
+def test_a_dataset_of_another_seed_names_the_force_option_which_rebuilds_it(tmp_path, capsys):
+    out = tmp_path / "d"
+    args = ["make-data", "--preset", "tiny", "--out", str(out), "--workers", "1", "--no-progress"]
+    assert cli.main(args + ["--counts", "1,0,0"]) == 0
+    capsys.readouterr()
+    # Another seed, and counts with no scan in common: dataset.json alone tells the settings apart.
+    for counts in ("1,0,0", "0,0,1"):
+        assert cli.main(args + ["--counts", counts, "--seed", "1"]) == 2
+        err = capsys.readouterr().err
+        assert "another preset or seed" in err and "--force" in err and "overwrite=True" in err
+        assert f"-m priors3d make-data --preset tiny --out {out} --seed 1 --workers 1 --counts {counts} " \
+               "--no-progress --force" in err
+    assert not (out / "test").exists() and read_json(out / "dataset.json")["seed"] == 0
+    with pytest.raises(DatasetMismatchError, match="overwrite=True"):
+        generate_dataset(out, preset="tiny", seed=1, counts=(0, 0, 1), workers=1, progress=False)
+    assert cli.main(args + ["--counts", "1,0,0", "--seed", "1", "--force"]) == 0
+    assert read_json(out / "dataset.json")["seed"] == 1
+    assert load_scan(out / "train" / "train_0000.npz").meta["seed"] == scan_seeds(1, "train", 0)[1]
+
+
+# --- Ctrl-C ----------------------------------------------------------------------------------------
+def test_ctrl_c_stops_promptly_keeps_finished_scans_and_prints_the_resume_command(tiny, tmp_path, capsys):
+    src, _ = tiny
+    out = tmp_path / "d"
+    total = 4
+    command = [sys.executable, "-m", "priors3d", "make-data", "--preset", "tiny", "--out", str(out),
+               "--counts", f"{total},0,0", "--workers", "2", "--no-progress"]
+    # A session of its own: Ctrl-C in a terminal signals the whole process group, workers included.
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "train").glob("train_*.json")):  # the sidecar: one scan is complete
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no scan appeared"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        sent = time.monotonic()
+        stdout, stderr = proc.communicate(timeout=30)
+        stopped = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, (stdout, stderr)
+    assert stopped < 10, stopped  # no queued scan was built
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    done = [p for p in sorted((out / "train").glob("train_*.npz")) if is_valid_scan(p)]
+    assert 1 <= len(done) < total
+    assert not list((out / "train").glob(".*.tmp"))  # no temporary files of the terminated workers
+    lines = [line for line in stderr.splitlines() if line.startswith("interrupted")]
+    assert len(lines) == 1 and f"{len(done)} of {total} scans are done" in lines[0], stderr
+    resume = shlex.split(lines[0].split("resume with: ", 1)[1])
+    assert resume[:4] == [sys.executable, "-m", "priors3d", "make-data"]
+    parse = cli.build_parser().parse_args
+    assert vars(parse(resume[3:])) == vars(parse(command[3:]))  # the same settings, seed included
+    # The printed command resumes (run here in-process, from the folder the first one ran in).
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert cli.main(resume[3:]) == 0
+    finally:
+        os.chdir(cwd)
+    assert f"skipped {len(done)}" in capsys.readouterr().out
+    assert all(is_valid_scan(out / "train" / f"train_{i:04d}.npz") for i in range(total))
+    for name in NAMES["train"]:  # as if never interrupted: the bytes of an uninterrupted run
+        assert sha256_file(out / "train" / f"{name}.npz") == sha256_file(src / "train" / f"{name}.npz")
+
+
+def test_ctrl_c_in_process_raises_generation_interrupted_and_the_cli_exits_130(tmp_path, monkeypatch, capsys):
+    def build(job):  # the first scan "finishes", Ctrl-C arrives during the second
+        if job["name"] != "train_0000":
+            raise KeyboardInterrupt
+        return {"name": job["name"], "classes": [], "completeness": [], "seconds": 0.0}
+
+    monkeypatch.setattr(dataset_mod, "_build_one", build)
+    with pytest.raises(GenerationInterrupted) as err:
+        generate_dataset(tmp_path / "d", preset="tiny", counts=(3, 0, 0), workers=1, progress=False)
+    assert isinstance(err.value, KeyboardInterrupt) and (err.value.done, err.value.total) == (1, 3)
+    assert not (tmp_path / "d" / "dataset.json").exists()
+    assert cli.main(["make-data", "--preset", "tiny", "--out", str(tmp_path / "d"), "--counts", "3,0,0",
+                     "--workers", "1"]) == 130
+    captured = capsys.readouterr()
+    lines = [line for line in captured.err.splitlines() if line.startswith("interrupted")]
+    assert len(lines) == 1 and "1 of 3 scans are done" in lines[0] and "Traceback" not in captured.err
+    assert lines[0].endswith(f"-m priors3d make-data --preset tiny --out {tmp_path / 'd'} --seed 0 --workers 1 "
+                             "--counts 3,0,0")

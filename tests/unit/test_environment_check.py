@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -403,3 +404,78 @@ def test_crashing_check_becomes_a_failure_and_json_stays_clean(tmp_path, monkeyp
 
 def test_bad_repo_is_a_usage_error(tmp_path):
     assert ec.main(["--repo", str(tmp_path / "nowhere")]) == 2
+
+
+# ------------------------------------------------------------------------ the checkout's .venv
+
+
+def _python_outside_the_venv():
+    """An interpreter that is not this virtual environment's (its base Python), or None."""
+    for candidate in (Path(sys.base_prefix) / "bin" / "python3", Path("/usr/bin/python3")):
+        if candidate.is_file() and Path(sys.base_prefix).resolve() != Path(sys.prefix).resolve():
+            return candidate
+    return None
+
+
+OUTSIDE = _python_outside_the_venv()
+needs_outside_python = pytest.mark.skipif(OUTSIDE is None, reason="no Python outside the virtual environment")
+
+
+def _fake_checkout(tmp_path):
+    """A copy of the script beside a `.venv/bin/python` that only reports how it was started."""
+    shutil.copy(SCRIPT, tmp_path / "environment_check.py")
+    python = tmp_path / ".venv" / "bin" / "python"
+    python.parent.mkdir(parents=True)
+    python.write_text('#!/bin/sh\necho "venv python started with: $*"\nexit 7\n')
+    python.chmod(0o755)
+    return tmp_path / "environment_check.py", python
+
+
+@needs_outside_python
+@pytest.mark.parametrize("json_mode", [False, True])
+def test_another_python_re_runs_the_script_with_the_checkout_venv(tmp_path, json_mode):
+    script, python = _fake_checkout(tmp_path)
+    args = (["--json"] if json_mode else []) + ["--repo", str(tmp_path / "missing")]
+    env = {k: v for k, v in os.environ.items() if k != ec.RERUN_ENV}
+    proc = subprocess.run([str(OUTSIDE), str(script), *args], capture_output=True, text=True, timeout=60,
+                          env=env, cwd=tmp_path)
+    assert proc.returncode == 7, proc.stdout + proc.stderr  # the exit status of the .venv's interpreter
+    notice, started = (proc.stderr, proc.stdout) if json_mode else proc.stdout.split("\n", 1)
+    assert started.strip() == f"venv python started with: {script} {' '.join(args)}"
+    assert notice.startswith("environment_check:") and notice.count("\n") <= 1, (proc.stdout, proc.stderr)
+    assert f"re-running with {python}" in notice and "make check" in notice and "FAIL" not in proc.stdout
+
+
+@needs_outside_python
+def test_the_real_venv_runs_when_the_system_python_starts_the_script(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != ec.RERUN_ENV}
+    proc = subprocess.run([str(OUTSIDE), str(SCRIPT), "--json", "--repo", str(tmp_path / "missing")],
+                          capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stdout == "", proc.stdout + proc.stderr
+    first, second = proc.stderr.splitlines()[:2]
+    assert f"re-running with {REPO / '.venv' / 'bin' / 'python'}" in first and "make check" in first
+    assert "is not a folder" in second
+
+
+def test_re_run_only_from_another_interpreter_and_only_once(tmp_path, monkeypatch, capsys):
+    script, python = _fake_checkout(tmp_path)
+    calls = []
+    monkeypatch.setattr(ec.os, "execv", lambda path, argv: calls.append((path, argv)))
+    monkeypatch.delenv(ec.RERUN_ENV, raising=False)
+    monkeypatch.setattr(ec.sys, "prefix", "/usr")  # another interpreter: re-run, with the arguments
+    ec.rerun_in_checkout_venv(["--repo", "x"], script=script)
+    assert calls == [(str(python), [str(python), str(script), "--repo", "x"])]
+    assert "re-running with" in capsys.readouterr().out
+    ec.rerun_in_checkout_venv(["--repo", "x"], script=script)  # the re-run itself: RERUN_ENV is set
+    assert len(calls) == 1
+    monkeypatch.delenv(ec.RERUN_ENV)
+    monkeypatch.setattr(ec.sys, "prefix", str(tmp_path / ".venv"))  # already the checkout's venv
+    ec.rerun_in_checkout_venv([], script=script)
+    (tmp_path / "elsewhere").mkdir()
+    shutil.copy(SCRIPT, tmp_path / "elsewhere" / "environment_check.py")  # no .venv beside it
+    monkeypatch.setattr(ec.sys, "prefix", "/usr")
+    ec.rerun_in_checkout_venv([], script=tmp_path / "elsewhere" / "environment_check.py")
+    assert len(calls) == 1 and capsys.readouterr().out == ""
+    monkeypatch.setattr(ec.os, "execv", lambda path, argv: (_ for _ in ()).throw(OSError("exec format error")))
+    ec.rerun_in_checkout_venv(["--json"], script=script)  # cannot start it: check this interpreter instead
+    assert "cannot start" in capsys.readouterr().err and ec.RERUN_ENV not in os.environ

@@ -1,5 +1,7 @@
 """TSDF fusion: a slow per-voxel reference, surfaces of known meshes, Open3D, and bad input."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -7,7 +9,7 @@ import trimesh
 
 from priors3d.benchmark.fusion import Open3DBlockFusion
 from priors3d.eval import mesh_chamfer_distance, point_to_mesh_distance
-from priors3d.fusion import TSDFVolume
+from priors3d.fusion import FusionInputWarning, TSDFVolume
 from priors3d.representations import marching_cubes
 from priors3d.geometry import VoxelGrid, intrinsics, intrinsics_from_fov, invert_pose, look_at
 from priors3d.synth.demo import demo_grid, demo_room, demo_trajectory
@@ -197,3 +199,77 @@ def test_voxels_on_the_camera_plane_are_skipped():
     vol = TSDFVolume(grid)
     vol.integrate(np.full((8, 8), 0.2, np.float32), K, np.eye(4))
     assert vol.weight[2, 2, 2] == 0 and vol.weight[2, 2, 3] == 1
+
+
+# --- inputs that are accepted but probably wrong -------------------------------------------------------
+def _plane_setup():
+    """A 1 m x 1 m x 1 m grid 0.5..1.5 m in front of a camera at the origin looking along +z."""
+    grid = VoxelGrid((-0.5, -0.5, 0.5), 0.1, (10, 10, 10))
+    return grid, intrinsics(50.0, 50.0, 31.5, 31.5), np.full((64, 64), 1.0, np.float32)
+
+
+def test_float_millimetre_depth_warns_with_the_divide_hint():
+    grid, K, depth = _plane_setup()
+    vol = TSDFVolume(grid)
+    with pytest.warns(FusionInputWarning, match=r"median of 1000.*metres.*depth / 1000") as record:
+        vol.integrate(depth * 1000.0, K, np.eye(4))
+    assert record[0].filename == __file__  # points at the caller of integrate, not into the library
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FusionInputWarning)
+        vol.integrate(depth * 1000.0, K, np.eye(4))  # once per volume: no second warning
+        far = depth.copy()
+        far[:8] = 50.0  # a few far pixels (a window, a long corridor) are not millimetres
+        TSDFVolume(grid).integrate(far, K, np.eye(4))
+
+
+def test_world_to_camera_pose_warns_that_no_voxel_was_updated():
+    scene = MeshScene([o.mesh for o in demo_room()])
+    K = intrinsics_from_fov(80, 60, 60.0)
+    pose = demo_trajectory(12)[0]
+    depth = scene.render(K, pose, 80, 60)["depth"]
+    assert TSDFVolume(demo_grid(0.1)).integrate(depth, K, pose) > 0
+    vol = TSDFVolume(demo_grid(0.1))
+    with pytest.warns(FusionInputWarning, match=r"updated 0 voxels.*camera-to-world.*invert_pose") as record:
+        assert vol.integrate(depth, K, invert_pose(pose)) == 0  # world-to-camera by mistake
+    assert record[0].filename == __file__
+    assert vol.frames_integrated == 1 and not vol.observed.any()
+    # A camera that looks away from the grid, and one whose view of the grid is hidden behind a wall
+    # 0.2 m in front of it (every voxel lies beyond the truncation behind the surface).
+    grid, K, _ = _plane_setup()
+    for depth, pose in [(np.full((64, 64), 2.0, np.float32), look_at([0, 0, 3.0], [0, 0, 6.0], up=(0, -1, 0))),
+                        (np.full((64, 64), 0.2, np.float32), np.eye(4))]:
+        with pytest.warns(FusionInputWarning, match="updated 0 voxels"):
+            assert TSDFVolume(grid).integrate(depth, K, pose) == 0
+
+
+def test_float_colour_in_0_255_is_refused_naming_the_range():
+    grid, K, depth = _plane_setup()
+    colour = np.zeros((64, 64, 3), np.float32)
+    colour[..., 0] = 200.0
+    with pytest.raises(ValueError, match=r"color holds float values in \[0, 200\].*\[0, 1\].*/ 255"):
+        TSDFVolume(grid, color=True).integrate(depth, K, np.eye(4), colour)
+    with pytest.raises(ValueError, match=r"color holds float values in \[-0.5, -0.5\].*\[0, 1\]"):
+        TSDFVolume(grid, color=True).integrate(depth, K, np.eye(4), np.full((64, 64, 3), -0.5, np.float32))
+    with pytest.raises(TypeError, match="color must be uint8.*int64"):
+        TSDFVolume(grid, color=True).integrate(depth, K, np.eye(4), colour.astype(np.int64))
+    vol = TSDFVolume(grid, color=True)
+    vol.integrate(depth, K, np.eye(4), colour / 255.0)
+    assert vol.color[vol.observed][:, 0].max() == pytest.approx(200 / 255)
+
+
+def test_normal_frames_warn_nothing():
+    """The demo room (with colour) and a synthetic scan fuse without a FusionInputWarning."""
+    from priors3d.synth.build import PRESETS, build_scan, sample_scan_room
+
+    objects = demo_room()
+    scene = MeshScene([o.mesh for o in objects])
+    K = intrinsics_from_fov(80, 60, 60.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FusionInputWarning)
+        vol = TSDFVolume(demo_grid(0.1), color=True)
+        for pose in demo_trajectory(12):
+            view = scene.render(K, pose, 80, 60)
+            assert vol.integrate(view["depth"], K, pose, view["color"]) > 0
+        config = PRESETS["tiny"]
+        scan = build_scan(sample_scan_room(0, config), config, 0, "normal")
+    assert scan.observed.any()

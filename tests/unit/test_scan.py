@@ -238,6 +238,24 @@ def test_missing_key_and_wrong_dtype(tmp_path):
         load_scan(path, verify=False)
 
 
+@pytest.mark.parametrize("K, words", [
+    (np.zeros((3, 3)), "fx=0.0, fy=0.0"),
+    (np.array([[5.0, 0, 2.5], [0, -5.0, 3.0], [0, 0, 1]]), "fy=-5.0"),
+    (np.array([[5.0, 0, 2.5], [0, 5.0, 3.0], [0, 0, 0]]), "[0.0, 0.0, 0.0]"),
+    (np.array([[5.0, 0, 2.5], [0, 5.0, 3.0], [0, 0, np.nan]]), "NaN"),
+])
+def test_file_with_invalid_intrinsics_is_refused_naming_the_field(tmp_path, K, words):
+    path = save_scan(make_scan(), tmp_path / "toy.npz")
+    rewrite_npz(path, lambda a: a.__setitem__("intrinsics", K))
+    with pytest.raises(ScanFormatError, match=r"toy\.npz.*intrinsics") as err:
+        load_scan(path, verify=False)
+    assert words in str(err.value) and "fx" in str(err.value)  # the value seen and what a pinhole K holds
+    scan = make_scan()
+    with pytest.raises(ValueError, match="^intrinsics") as err:
+        Scan(**{**{k: getattr(scan, k) for k in Scan.__dataclass_fields__}, "intrinsics": K})
+    assert words in str(err.value)
+
+
 @pytest.mark.parametrize("version, words", [(0, "older"), (SCAN_SCHEMA_VERSION + 1, "newer"), ("x", "integer")])
 def test_other_schema_version(tmp_path, version, words):
     path = save_scan(make_scan(), tmp_path / "toy.npz")

@@ -24,7 +24,8 @@ field                shape                 dtype      meaning
 ``depth``            (N, H, W)             float32    depth maps, metres; <= 0 / NaN = no measurement
 ``color``            (N, H, W, 3)          uint8      colour images
 ``poses``            (N, 4, 4)             float64    camera-to-world
-``intrinsics``       (3, 3) or None        float64    pinhole K; None only when N == 0
+``intrinsics``       (3, 3) or None        float64    pinhole K (fx, fy > 0, no skew, last row 0 0 1);
+                                                      None only when N == 0
 ``points``           (P, 3) or None        float32    per-frame point clouds, world metres, flattened
 ``point_offsets``    (N + 1,) or None      int64      frame n owns ``points[off[n]:off[n + 1]]``
 ``meta``             --                    dict       JSON-serialisable extras (scene spec, seed, ...)
@@ -64,6 +65,7 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import CLASSES
+from ..geometry.camera import check_intrinsics
 from ..geometry.grid import VoxelGrid
 from ..io import read_json, save_npz, sha256_file, write_json
 
@@ -83,6 +85,7 @@ SCAN_SCHEMA_VERSION = 1
 REGENERATE_HINT = "regenerate it with `python -m priors3d make-data ...`"
 
 _THING_IDS = np.array([c.id for c in CLASSES if c.is_thing], dtype=np.int64)
+_PINHOLE = "a pinhole K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with finite entries and fx, fy > 0"
 _BOX_TOL = 1e-3  # voxels of slack when checking that a mask window lies inside its box
 
 _VOLUME_DTYPES = {"tsdf": np.float32, "weight": np.float32, "semantic": np.uint8, "instance": np.int16}
@@ -272,7 +275,11 @@ class Scan:
         else:
             K = _check_array("intrinsics", self.intrinsics, (3, 3), np.float64)
             if not np.isfinite(K).all():
-                _fail("intrinsics", "contains NaN or inf")
+                _fail("intrinsics", f"contains NaN or inf, got {K.tolist()}; expected {_PINHOLE}")
+            try:
+                check_intrinsics(K, "K")
+            except ValueError as exc:
+                _fail("intrinsics", f"{exc}; expected {_PINHOLE}")
         if (self.points is None) != (self.point_offsets is None):
             _fail("points" if self.points is None else "point_offsets",
                   "is None while the other of points / point_offsets is given; give both or neither")

@@ -24,9 +24,26 @@ cores without oversubscription. With ``workers=1``, or a single scan left to bui
 this process.
 
 Resuming. A scan whose ``.npz`` and sidecar agree (:func:`~priors3d.data.scan.is_valid_scan`) is
-skipped, so an interrupted run continues where it stopped. A valid scan made with another preset or
-seed raises ValueError (choose another ``out_dir`` or delete it) rather than being silently mixed in.
+skipped, so an interrupted run continues where it stopped, with the same bytes as an uninterrupted
+one. A ``dataset.json`` or a valid scan made with another preset or seed raises
+:class:`DatasetMismatchError` (a ValueError: choose another ``out_dir``, delete the folder, or pass
+``overwrite=True``, ``--force`` on the command line) rather than being silently mixed in.
 ``overwrite=True`` rebuilds every scan regardless.
+
+Other people's files. ``out_dir`` must be new, empty, or a folder of this generator: one that holds
+our ``dataset.json`` (``"format": "priors3d.dataset"``), or, after an interrupted first run, nothing
+but ``train/`` / ``val/`` / ``test/`` folders of our scan files (hidden entries, such as the temporary
+files of atomic writes, are ignored). Anything else raises :class:`ForeignFolderError` (a ValueError
+naming the folder and a few of its files), even with ``overwrite=True``: the generator would write
+``dataset.json`` and ``train/train_0000.npz`` ... over files of the same names.
+
+Interruption. Ctrl-C (KeyboardInterrupt) stops the run promptly: queued scans are cancelled, the
+worker processes are terminated without finishing the scans they are building (the workers ignore
+SIGINT themselves; the parent stops them), their temporary files are removed, and
+:class:`GenerationInterrupted` (a KeyboardInterrupt) is raised with the number of scans that are done.
+Every finished scan stays on disk, so running the same call again resumes. ``python -m priors3d
+make-data`` turns it into one line with the command that resumes, and exit status 130. A scan that
+fails in a worker stops the run in the same way and raises RuntimeError naming its file.
 
 Summary (returned, and stored in ``dataset.json``): scans per split, objects per thing class (per
 split and in total), mean completeness (the mean over objects of visible / complete voxels,
@@ -38,8 +55,13 @@ deterministic (as ``data_small/`` needs).
 
 from __future__ import annotations
 
+import json
 import multiprocessing
+import re
+import signal
+import threading
 import time
+import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from numbers import Integral
 from pathlib import Path
@@ -52,8 +74,8 @@ from ..data.scan import is_valid_scan, load_scan, save_scan, sidecar_path
 from ..io import read_json, write_json
 from .build import PRESETS
 
-__all__ = ["DEFAULT_COUNTS", "scan_seeds", "parse_counts", "generate_dataset",
-           "format_summary"]
+__all__ = ["DEFAULT_COUNTS", "scan_seeds", "parse_counts", "generate_dataset", "format_summary",
+           "DatasetMismatchError", "ForeignFolderError", "GenerationInterrupted"]
 
 #: Scans per split for each preset. Compact: about 1.1-1.5 s per scan and core, so 200 scans take
 #: roughly 2-3 minutes on two cores. Tiny: a few seconds, for tests and quick runs.
@@ -66,6 +88,35 @@ THING_NAMES = [c.name for c in CLASSES if c.is_thing]
 
 #: Room layouts tried per scan before giving up (see :func:`room_seed`).
 MAX_ROOM_ATTEMPTS = 16
+
+#: How the generator names a scan's two files inside its split folder.
+_SCAN_FILE = re.compile(rf"(?P<split>{'|'.join(SPLITS)})_\d{{4,}}\.(?:npz|json)")
+#: Files of an out_dir that are not ours, named in a ForeignFolderError.
+_FOREIGN_SHOWN = 5
+
+
+class DatasetMismatchError(ValueError):
+    """``out_dir`` holds a dataset (or scans) made with another preset or seed than asked for."""
+
+
+class ForeignFolderError(ValueError):
+    """``out_dir`` is not empty and holds files that this generator did not write."""
+
+
+class GenerationInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :func:`generate_dataset`; every finished scan is kept and a second call resumes.
+
+    Attributes:
+        out_dir: the dataset folder (a Path).
+        done: scans of the requested dataset that are complete on disk, or None when the run was
+            interrupted while it was still checking the scans already there.
+        total: scans requested.
+    """
+
+    def __init__(self, out_dir, done, total: int):
+        self.out_dir, self.done, self.total = Path(out_dir), done, int(total)
+        count = "some" if done is None else f"{done} of {total}"
+        super().__init__(f"interrupted: {count} scans are done in {self.out_dir}; the same call resumes")
 
 
 def scan_seeds(seed: int, split: str, index: int) -> tuple[int, int]:
@@ -122,6 +173,9 @@ def parse_counts(counts, preset: str = "compact") -> dict:
 
 
 def _init_worker():
+    # Ctrl-C in a terminal reaches every process of the group: the parent alone handles it (and
+    # terminates the workers), so that no worker prints a KeyboardInterrupt traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     import torch
 
     torch.set_num_threads(1)
@@ -153,13 +207,119 @@ def _build_one(job: dict) -> dict:
     return {"name": job["name"], **_scan_stats(scan), "seconds": time.perf_counter() - start}
 
 
+_REBUILD_HINT = ("use another out_dir (--out), delete the folder, or rebuild it with these settings: add --force "
+                 "to the make-data command line (overwrite=True in Python)")
+
+
 def _check_existing(path: Path, job: dict, config_dict: dict) -> None:
-    """Raise ValueError when a valid scan at ``path`` was made with another preset or seed."""
+    """Raise DatasetMismatchError when a valid scan at ``path`` was made with another preset or seed."""
     meta = (read_json(sidecar_path(path)) or {}).get("meta", {})
     if meta.get("config") != config_dict or meta.get("seed") != job["scan_seed"]:
-        raise ValueError(f"{path} exists but was made with another preset or seed than "
-                         f"preset={job['preset']!r}, seed={job['dataset_seed']}; use another out_dir, "
-                         f"delete the folder, or pass overwrite=True")
+        raise DatasetMismatchError(f"{path} exists but was made with another preset or seed than "
+                                   f"preset={job['preset']!r}, seed={job['dataset_seed']}; {_REBUILD_HINT}")
+
+
+def _our_dataset_record(path: Path):
+    """The parsed ``dataset.json`` at ``path`` when this generator wrote it, else None."""
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return record if isinstance(record, dict) and record.get("format") == "priors3d.dataset" else None
+
+
+def _is_our_scan_file(path: Path) -> bool:
+    """True for a scan file of ours: a sidecar or an npz whose header says ``"format": "priors3d.scan"``."""
+    try:
+        if path.suffix == ".json":
+            info = json.loads(path.read_text(encoding="utf-8"))
+        else:
+            with np.load(path, allow_pickle=False) as npz:  # reads the small header member only
+                info = json.loads(npz["header"].tobytes().decode("utf-8"))
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, UnicodeDecodeError):
+        return False
+    return isinstance(info, dict) and info.get("format") == "priors3d.scan"
+
+
+def _foreign_entries(out_dir: Path) -> list:
+    """Entries of ``out_dir`` (relative paths) that this generator did not write; [] when the folder
+    is missing, empty, holds our ``dataset.json``, or holds nothing but our split folders of scans."""
+    if not out_dir.is_dir():
+        return []
+    record = out_dir / DATASET_FILE
+    if record.exists() and _our_dataset_record(record) is not None:
+        return []
+    foreign = []
+    for entry in sorted(out_dir.iterdir()):
+        if entry.name.startswith("."):
+            continue  # hidden: temporary files of atomic writes, a resume stamp, .DS_Store
+        if entry.name not in SPLITS or not entry.is_dir():
+            foreign.append(entry.name + ("/" if entry.is_dir() else ""))
+            continue
+        for inner in sorted(entry.iterdir()):
+            if inner.name.startswith("."):
+                continue
+            match = _SCAN_FILE.fullmatch(inner.name)
+            if not (match and match["split"] == entry.name and inner.is_file() and _is_our_scan_file(inner)):
+                foreign.append(f"{entry.name}/{inner.name}" + ("/" if inner.is_dir() else ""))
+    return foreign
+
+
+def _check_folder(out_dir: Path, preset: str, config_dict: dict, seed: int, overwrite: bool) -> None:
+    """Refuse a folder of someone else's files, and (unless ``overwrite``) a dataset of other settings."""
+    foreign = _foreign_entries(out_dir)
+    if foreign:
+        shown = ", ".join(foreign[:_FOREIGN_SHOWN]) + (f" and {len(foreign) - _FOREIGN_SHOWN} more"
+                                                       if len(foreign) > _FOREIGN_SHOWN else "")
+        raise ForeignFolderError(
+            f"out_dir={str(out_dir)!r} is not empty and holds no priors3d dataset (found {shown}); make-data "
+            f"writes {DATASET_FILE} and {'/, '.join(SPLITS)}/ there and would overwrite files of the same names. "
+            "Choose a new or empty folder for --out (out_dir), or move these files away "
+            "(--force / overwrite=True does not apply: it rebuilds only a dataset that make-data made)")
+    record = _our_dataset_record(out_dir / DATASET_FILE) if (out_dir / DATASET_FILE).exists() else None
+    if record is not None and not overwrite and (record.get("config") != config_dict or record.get("seed") != seed):
+        raise DatasetMismatchError(
+            f"{out_dir / DATASET_FILE} describes a dataset made with another preset or seed "
+            f"(preset={record.get('preset')!r}, seed={record.get('seed')!r}, or another version of that "
+            f"preset) than preset={preset!r}, seed={seed}; {_REBUILD_HINT}")
+
+
+def _temporary_files(job: dict) -> list:
+    """Temporary files that an interrupted save of ``job``'s scan may have left (see priors3d.io)."""
+    path = Path(job["path"])
+    return [p for name in (path.name, sidecar_path(path).name) for p in path.parent.glob(f".{name}.*.tmp")]
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued scans and terminate the workers now, without waiting for their scans.
+
+    The pool itself cancels what is queued (``shutdown(cancel_futures=True)``; cancelling futures by
+    hand races with the pool's own clean-up in Python 3.11, which then prints an InvalidStateError);
+    the workers are then terminated, which marks the scans they were building as failed.
+    """
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+    if terminate is not None:
+        terminate()
+        return
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=5)
+
+
+def _spawn_without_sigint(submit):
+    """Run ``submit()`` (which starts worker processes) with SIGINT ignored, so that the workers are
+    born ignoring it (Python keeps an ignored SIGINT ignored), then restore the handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return submit()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return submit()
+    finally:  # None: a handler not set from Python; give back Python's usual one
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
 
 
 # ------------------------------------------------------------------------------------- generate
@@ -184,8 +344,11 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
         "mean_completeness_per_split", "disk_bytes", "run": {"built", "skipped", "workers",
         "wall_time_s", "seconds_per_scan", "build_seconds_per_scan"}}``.
     Raises:
-        ValueError naming the argument for an unknown preset, a bad seed, counts or workers, or a
-        folder holding scans made with other settings.
+        ValueError naming the argument for an unknown preset, a bad seed, counts or workers;
+        :class:`ForeignFolderError` (a ValueError) for a non-empty folder of someone else's files;
+        :class:`DatasetMismatchError` (a ValueError) for a folder holding a dataset or scans made
+        with other settings (unless ``overwrite``); :class:`GenerationInterrupted` (a
+        KeyboardInterrupt) when Ctrl-C stops the run, after the workers were terminated.
     """
     from tqdm.auto import tqdm
 
@@ -200,6 +363,7 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"out_dir={str(out_dir)!r} exists and is not a folder")
     config_dict = PRESETS[preset].to_dict()
+    _check_folder(out_dir, preset, config_dict, int(seed), overwrite)
     start = time.perf_counter()
 
     jobs = []
@@ -211,13 +375,16 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
                          "preset": preset, "room_seed": room_seed, "scan_seed": scan_seed,
                          "dataset_seed": int(seed)})
     stats, todo = {}, []
-    for job in jobs:
-        path = Path(job["path"])
-        if not overwrite and is_valid_scan(path):
-            _check_existing(path, job, config_dict)
-            stats[job["name"]] = _scan_stats(load_scan(path, verify=False))
-        else:
-            todo.append(job)
+    try:
+        for job in jobs:
+            path = Path(job["path"])
+            if not overwrite and is_valid_scan(path):
+                _check_existing(path, job, config_dict)
+                stats[job["name"]] = _scan_stats(load_scan(path, verify=False))
+            else:
+                todo.append(job)
+    except KeyboardInterrupt:
+        raise GenerationInterrupted(out_dir, None, len(jobs)) from None
     for split in SPLITS:
         if counts[split]:
             (out_dir / split).mkdir(parents=True, exist_ok=True)
@@ -241,19 +408,28 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
                 torch.set_num_threads(threads)
         else:
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context,
-                                     initializer=_init_worker) as pool:
-                futures = {pool.submit(_build_one, job): job for job in todo}
+            pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context,
+                                       initializer=_init_worker)
+            try:
+                futures = _spawn_without_sigint(lambda: {pool.submit(_build_one, job): job for job in todo})
                 for future in as_completed(futures):
                     try:
                         result = future.result()
                     except Exception as exc:
-                        for other in futures:
-                            other.cancel()
                         raise RuntimeError(f"building {futures[future]['path']} failed: {exc}") from exc
                     stats[result["name"]] = result
                     build_seconds.append(result["seconds"])
                     bar.update(1)
+            except BaseException:  # Ctrl-C or a failed scan: stop now, keep what is finished
+                _stop_pool(pool)
+                for job in todo:  # a terminated worker may have been writing its scan
+                    if job["name"] not in stats:
+                        for tmp in _temporary_files(job):
+                            tmp.unlink(missing_ok=True)
+                raise
+            pool.shutdown(wait=True)
+    except KeyboardInterrupt:
+        raise GenerationInterrupted(out_dir, len(stats), len(jobs)) from None
     finally:
         bar.close()
     wall = time.perf_counter() - start
