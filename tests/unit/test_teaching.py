@@ -1,9 +1,12 @@
-"""Student copies: solutions replaced by stubs; malformed markers rejected."""
+"""Student copies: solutions replaced by stubs; malformed markers rejected. The lesson map: titles,
+summaries and the lessons that need the main job, read from the notebooks."""
+
+from pathlib import Path
 
 import nbformat
 import pytest
 
-from priors3d.teaching import strip_solutions, student_notebook, write_student_copies
+from priors3d.teaching import Lesson, lesson_map, strip_solutions, student_notebook, write_student_copies
 
 CELL = """def area(r):
     # BEGIN SOLUTION
@@ -52,3 +55,57 @@ def test_notebook_copy_clears_outputs_and_counts(tmp_path):
     nbformat.write(nbformat.v4.new_notebook(), tmp_path / "nb" / "98_empty.ipynb")
     with pytest.raises(ValueError, match="no '# BEGIN SOLUTION'"):
         write_student_copies(tmp_path / "nb", tmp_path / "out")
+
+
+def write_lesson(folder, name, title_cell, *code):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_markdown_cell(title_cell)] + [nbformat.v4.new_code_cell(c) for c in code]
+    nbformat.write(nb, folder / name)
+
+
+def test_lesson_map_reads_title_summary_and_main_job(tmp_path):
+    write_lesson(tmp_path, "01_first.ipynb", "# 01 · First steps\n\nA paragraph that\nspans two lines.\n\nMore text.",
+                 "x = 1")
+    write_lesson(tmp_path, "00_tour.ipynb", "# 00 · A tour\nRight below the title.",
+                 "print('the main job writes the results/ folder')")          # not a path: no main job
+    write_lesson(tmp_path, "02_data.ipynb", "# 02 · Data\n\nReads a dataset.",
+                 "data_dir = lesson_data_dir(DATA_DIR, quick=QUICK)")
+    write_lesson(tmp_path, "03_models.ipynb", "# 03 · Models\n\nLoads models.",
+                 'MODELS_DIR = "../results/models"', "data_dir = lesson_data_dir(None)")
+    (tmp_path / "notes.ipynb").write_text("not a lesson")                       # no NN_ prefix: ignored
+    lessons = lesson_map(tmp_path)
+    assert [x.file for x in lessons] == ["00_tour.ipynb", "01_first.ipynb", "02_data.ipynb", "03_models.ipynb"]
+    assert lessons[1] == Lesson("01_first.ipynb", "01", "First steps", "A paragraph that spans two lines.", ())
+    assert lessons[0].summary == "Right below the title." and lessons[0].title == "A tour"
+    assert [x.main_job for x in lessons] == [(), (), ("dataset",), ("dataset", "trained models")]
+    assert [x.needs_main_job for x in lessons] == [False, False, False, True]   # the sample stands in for data
+
+
+def test_lesson_map_only_counts_code_cells(tmp_path):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_markdown_cell("# 04 · Prose\n\nMentions `lesson_data_dir(...)` and 'results/'."),
+                nbformat.v4.new_markdown_cell("Run `make reproduce` to fill '../results/models'.")]
+    nbformat.write(nb, tmp_path / "04_prose.ipynb")
+    assert lesson_map(tmp_path)[0].main_job == ()
+
+
+@pytest.mark.parametrize(
+    "name, title_cell, message",
+    [
+        ("05_x.ipynb", "# 06 · Wrong number\n\nText.", "first cell must be"),
+        ("05_x.ipynb", "Just text, no heading", "first cell must be"),
+        ("05_x.ipynb", "# 05 · Title only\n\n", "no paragraph"),
+    ],
+)
+def test_lesson_map_rejects_a_malformed_first_cell(tmp_path, name, title_cell, message):
+    write_lesson(tmp_path, name, title_cell)
+    with pytest.raises(ValueError, match=message):
+        lesson_map(tmp_path)
+
+
+def test_lesson_map_of_the_repository():
+    notebooks = Path(__file__).resolve().parents[2] / "notebooks"
+    lessons = lesson_map(notebooks)
+    assert [x.file for x in lessons] == sorted(p.name for p in notebooks.glob("[0-9][0-9]_*.ipynb"))
+    assert all(x.number == x.file[:2] and x.title and x.summary for x in lessons)
+    assert not lessons[0].needs_main_job, "the tour makes everything it shows itself"
