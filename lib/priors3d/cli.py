@@ -95,9 +95,17 @@ def _reproduce(args) -> int:
 def _student(args) -> int:
     from .teaching import write_student_copies
 
-    counts = write_student_copies(args.notebooks, args.out)
-    for name, n in counts.items():
-        print(f"{Path(args.out) / name}: {n} exercises stubbed")
+    refresh = "all" if args.refresh == ["all"] else (args.refresh or ())
+    try:
+        status = write_student_copies(args.notebooks, args.out, refresh=refresh)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for name, note in status.items():
+        print(f"{Path(args.out) / name}: {note}")
+    if "kept" in status.values():
+        print(f"copies that exist are kept with your answers; start one afresh with --refresh NAME "
+              f"(its old copy goes to {Path(args.out) / 'backups'})")
     return 0
 
 
@@ -307,6 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     stu = sub.add_parser("student", help="student copies of the notebooks")
     stu.add_argument("--notebooks", default="notebooks")
     stu.add_argument("--out", default="student")
+    stu.add_argument("--refresh", nargs="+", metavar="NAME", default=None,
+                     help="replace these copies (e.g. 02_tsdf_fusion.ipynb, or 'all'), keeping a backup")
     stu.set_defaults(run=_student)
 
     sample = sub.add_parser("make-sample", help="regenerate data_small/")

@@ -12,7 +12,9 @@ cell) and tells which of them need the main job's outputs (``make reproduce``) f
 
 from __future__ import annotations
 
+import os
 import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,17 +69,50 @@ def student_notebook(nb: nbformat.NotebookNode, name: str = "notebook") -> tuple
     return nb, total
 
 
-def write_student_copies(notebook_dir, out_dir) -> dict[str, int]:
-    """Write ``out_dir/NN_topic.ipynb`` for every notebook of ``notebook_dir``; returns
-    {file name: number of exercises stubbed}. A lesson without exercises raises ValueError."""
-    counts = {}
-    for path in sorted(Path(notebook_dir).glob("[0-9][0-9]_*.ipynb")):
+def write_student_copies(notebook_dir, out_dir, refresh=()) -> dict[str, str]:
+    """Write ``out_dir/NN_topic.ipynb`` for every lesson of ``notebook_dir`` that has no copy there yet.
+
+    A student's copy holds their answers, so an existing one is never replaced, unless its file name is in
+    ``refresh`` (or ``refresh`` is ``"all"``): then the old copy is first moved to
+    ``out_dir/backups/NN_topic-<YYYYmmdd-HHMMSS>.ipynb``.
+
+    Returns:
+        {file name: "written" | "kept" | "refreshed (backup: PATH)"}, one entry per lesson.
+    Raises:
+        ValueError naming the folder when it is missing or holds no lesson, naming a ``refresh`` entry that is
+        not a lesson, or naming a lesson without exercises.
+    """
+    folder = Path(notebook_dir)
+    if not folder.is_dir():
+        raise ValueError(f"notebook_dir={str(folder)!r} is not a folder; pass the lessons' folder (notebooks/)")
+    paths = sorted(folder.glob("[0-9][0-9]_*.ipynb"))
+    if not paths:
+        raise ValueError(f"notebook_dir={str(folder)!r} holds no lesson (no NN_topic.ipynb file)")
+    names = [p.name for p in paths]
+    wanted = set(names) if refresh == "all" else set(refresh)
+    unknown = sorted(wanted - set(names))
+    if unknown:
+        raise ValueError(f"refresh={unknown} names no lesson of {folder}; expected file names such as {names[0]!r} "
+                         f"or 'all'")
+    out = Path(out_dir)
+    status = {}
+    for path in paths:
         nb, n = student_notebook(nbformat.read(path, as_version=4), name=path.name)
         if n == 0:
             raise ValueError(f"{path} has no '{BEGIN}' blocks: every lesson ends with exercises")
-        atomic_write_text(Path(out_dir) / path.name, nbformat.writes(nb))
-        counts[path.name] = n
-    return counts
+        target = out / path.name
+        if target.exists() and path.name not in wanted:
+            status[path.name] = "kept"
+            continue
+        note = "written"
+        if target.exists():
+            backup = out / "backups" / f"{target.stem}-{time.strftime('%Y%m%d-%H%M%S')}.ipynb"
+            backup.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(target, backup)
+            note = f"refreshed (backup: {backup})"
+        atomic_write_text(target, nbformat.writes(nb))
+        status[path.name] = note
+    return status
 
 
 #: What a lesson's code can read of the main job's outputs: name -> a regular expression searched in its

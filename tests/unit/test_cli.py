@@ -40,3 +40,17 @@ def test_bad_arguments_name_the_option(capsys):
     assert "--frames=0" in capsys.readouterr().err
     assert main(["bench", "fusion", "--voxel-size", "-1"]) == 2
     assert "--voxel-size" in capsys.readouterr().err
+
+
+def test_student_command_keeps_answers_and_names_a_bad_folder(tmp_path, capsys):
+    assert main(["student", "--notebooks", str(REPO / "notebooks"), "--out", str(tmp_path)]) == 0
+    first = sorted(tmp_path.glob("*.ipynb"))[0]
+    first.write_text(first.read_text() + " ")
+    edited = first.read_text()
+    capsys.readouterr()
+    assert main(["student", "--notebooks", str(REPO / "notebooks"), "--out", str(tmp_path)]) == 0
+    assert first.read_text() == edited and "--refresh" in capsys.readouterr().out
+    assert main(["student", "--notebooks", str(REPO / "notebooks"), "--out", str(tmp_path), "--refresh", first.name]) == 0
+    assert first.read_text() != edited and len(list((tmp_path / "backups").glob("*.ipynb"))) == 1
+    assert main(["student", "--notebooks", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 2
+    assert "nowhere" in capsys.readouterr().err

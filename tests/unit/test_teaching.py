@@ -50,7 +50,7 @@ def test_notebook_copy_clears_outputs_and_counts(tmp_path):
     assert nb.cells[1].execution_count == 4  # the original is untouched
     (tmp_path / "nb").mkdir()
     nbformat.write(nb, tmp_path / "nb" / "99_x.ipynb")
-    assert write_student_copies(tmp_path / "nb", tmp_path / "out") == {"99_x.ipynb": 2}
+    assert write_student_copies(tmp_path / "nb", tmp_path / "out") == {"99_x.ipynb": "written"}
     assert (tmp_path / "out" / "99_x.ipynb").exists()
     nbformat.write(nbformat.v4.new_notebook(), tmp_path / "nb" / "98_empty.ipynb")
     with pytest.raises(ValueError, match="no '# BEGIN SOLUTION'"):
@@ -109,3 +109,27 @@ def test_lesson_map_of_the_repository():
     assert [x.file for x in lessons] == sorted(p.name for p in notebooks.glob("[0-9][0-9]_*.ipynb"))
     assert all(x.number == x.file[:2] and x.title and x.summary for x in lessons)
     assert not lessons[0].needs_main_job, "the tour makes everything it shows itself"
+
+
+def test_student_copies_are_never_replaced_without_refresh(tmp_path):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_markdown_cell("# 99 x"), nbformat.v4.new_code_cell("# BEGIN SOLUTION\ny = 2\n# END SOLUTION")]
+    (tmp_path / "nb").mkdir()
+    nbformat.write(nb, tmp_path / "nb" / "99_x.ipynb")
+    write_student_copies(tmp_path / "nb", tmp_path / "out")
+    mine = tmp_path / "out" / "99_x.ipynb"
+    mine.write_text(mine.read_text().replace("Exercise 1", "my answer"))
+    answered = mine.read_text()
+    assert write_student_copies(tmp_path / "nb", tmp_path / "out") == {"99_x.ipynb": "kept"}
+    assert mine.read_text() == answered
+    status = write_student_copies(tmp_path / "nb", tmp_path / "out", refresh=["99_x.ipynb"])
+    assert status["99_x.ipynb"].startswith("refreshed (backup: ")
+    backups = list((tmp_path / "out" / "backups").glob("99_x-*.ipynb"))
+    assert len(backups) == 1 and backups[0].read_text() == answered and "my answer" not in mine.read_text()
+    with pytest.raises(ValueError, match=r"refresh=\['nope.ipynb'\] names no lesson"):
+        write_student_copies(tmp_path / "nb", tmp_path / "out", refresh=["nope.ipynb"])
+    with pytest.raises(ValueError, match="is not a folder"):
+        write_student_copies(tmp_path / "missing", tmp_path / "out")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no lesson"):
+        write_student_copies(tmp_path / "empty", tmp_path / "out")
