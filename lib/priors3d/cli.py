@@ -25,7 +25,7 @@ __all__ = ["main"]
 
 
 def _bench(args) -> int:
-    from .benchmark.fusion import run_fusion_benchmark
+    from .bench.fusion import run_fusion_benchmark
     from .io import write_json
 
     result = run_fusion_benchmark(num_frames=args.frames, width=args.width, height=args.height,
@@ -54,7 +54,7 @@ def _bench(args) -> int:
 
 
 def _bench_backprojection(args) -> int:
-    from .benchmark.backprojection import run_backprojection_benchmark
+    from .bench.backprojection import run_backprojection_benchmark
     from .io import write_json
 
     try:

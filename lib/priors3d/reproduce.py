@@ -115,7 +115,7 @@ def _bench_step(out: Path, quick: bool) -> Step:
     settings = dict(num_frames=20, rounds=1) if quick else dict(num_frames=100, rounds=3)
 
     def run(resume: bool):
-        from .benchmark.fusion import run_fusion_benchmark
+        from .bench.fusion import run_fusion_benchmark
 
         write_json(result, run_fusion_benchmark(profile=True, progress=False, **settings))
 
@@ -223,7 +223,7 @@ def _backprojection_step(out: Path, quick: bool, data_dir: Path | None = None) -
     settings = {"rounds": 1 if quick else 3}
 
     def run(resume: bool):
-        from .benchmark.backprojection import run_backprojection_benchmark
+        from .bench.backprojection import run_backprojection_benchmark
 
         write_json(result, run_backprojection_benchmark(data_dir=data_dir, **settings))
 

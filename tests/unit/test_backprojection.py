@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import priors3d.geometry.projection as projection
-from priors3d.benchmark.backprojection import run_backprojection_benchmark
+from priors3d.bench.backprojection import run_backprojection_benchmark
 from priors3d.cli import main
 from priors3d.data.prepare import coverage_matrix
 from priors3d.data.scan import load_scan

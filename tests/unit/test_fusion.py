@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from priors3d.benchmark.fusion import Open3DBlockFusion
+from priors3d.bench.fusion import Open3DBlockFusion
 from priors3d.eval import mesh_chamfer_distance, point_to_mesh_distance
 from priors3d.fusion import FusionInputWarning, TSDFVolume
 from priors3d.representations import marching_cubes

@@ -23,7 +23,7 @@ LAYERS = {
     "models": 7,
     "eval": 8,
     "train": 9,
-    "bench": 10, "benchmark": 10,
+    "bench": 10, "benchmark": 10,  # bench: speed benchmarks; benchmark: the data-efficient protocols (Chapter 5)
     "viz": 11, "report": 11, "teaching": 11,
     "reproduce": 12,
     "cli": 13, "__init__": 13,
