@@ -70,8 +70,10 @@ bench: setup
 student: setup
 	$(PY) -m priors3d student --out student
 
+# Serves the repository root (the lessons in notebooks/, your copies in student/) and opens the tour;
+# 3D views load through Jupyter's own port (jupyter-server-proxy), so a remote lab needs one forwarded port.
 lab: setup
-	$(VENV)/bin/jupyter lab --notebook-dir=notebooks \
+	PYVISTA_TRAME_SERVER_PROXY_PREFIX=/proxy/ $(VENV)/bin/jupyter lab --ServerApp.root_dir=. --LabApp.default_url=/lab/tree/notebooks/00_tour.ipynb \
 	  --MappingKernelManager.default_kernel_name=$(KERNEL) $(if $(filter 0,$(shell id -u)),--allow-root)
 
 clean-results:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from priors3d.geometry.grid import VoxelGrid
-from priors3d.viz import box_outline, interact, new_plotter, room_camera, voxel_cubes
+from priors3d.viz import box_outline, fit_camera, interact, new_plotter, room_camera, voxel_cubes
 
 
 def test_voxel_cubes_one_cube_per_voxel_with_its_colour():
@@ -26,12 +26,41 @@ def test_box_outline_spans_the_box():
     np.testing.assert_allclose(outline.bounds, [0.5, 1.5, 1.0, 3.0, 0.0, 0.8])
 
 
-def test_room_camera_looks_at_the_room_middle():
+def _in_view(p, points):
+    """Each point's largest |x| / (z tan(half angle)) in the camera frame: <= 1 means inside the picture."""
+    position, focus, up = (np.asarray(v, float) for v in p.camera_position)
+    forward = (focus - position) / np.linalg.norm(focus - position)
+    right = np.cross(forward, up) / np.linalg.norm(np.cross(forward, up))
+    true_up = np.cross(right, forward)
+    tan_v = np.tan(np.radians(p.camera.view_angle) / 2)
+    tan_h = tan_v * p.window_size[0] / p.window_size[1]
+    rel = np.asarray(points, float) - position
+    depth = rel @ forward
+    return np.maximum(np.abs(rel @ right) / (depth * tan_h), np.abs(rel @ true_up) / (depth * tan_v))
+
+
+def test_room_camera_sees_the_whole_room_from_above_a_corner():
     p = new_plotter(window_size=(64, 48))
     room_camera(p, (1.0, 2.0, 0.0), (5.0, 6.0, 2.5))
     position, focus, up = p.camera_position
-    np.testing.assert_allclose(focus, (3.0, 4.0, 0.3))
-    assert position[2] > 2.5 and position[1] < 2.0 and tuple(up) == pytest.approx((0, 0, 1))
+    assert position[2] > 2.5 and position[1] < 2.0 and position[0] > 5.0 and tuple(up) != (0, 0, 0)
+    corners = np.array(np.meshgrid((1.0, 5.0), (2.0, 6.0), (0.0, 2.5), indexing="ij")).reshape(3, -1).T
+    fit = _in_view(p, corners)
+    assert fit.max() <= 1.0 and fit.max() > 0.9  # every corner inside, and the room fills the picture
+    p.close()
+
+
+def test_fit_camera_keeps_the_direction_and_frames_the_box():
+    p = new_plotter(window_size=(80, 40))
+    p.camera_position = [(10.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)]
+    fit_camera(p, (-1.0, -3.0, -0.5), (1.0, 3.0, 0.5))
+    position, focus, _ = (np.asarray(v) for v in p.camera_position)
+    direction = (focus - position) / np.linalg.norm(focus - position)
+    np.testing.assert_allclose(direction, (-1.0, 0.0, 0.0), atol=1e-9)
+    corners = np.array(np.meshgrid((-1.0, 1.0), (-3.0, 3.0), (-0.5, 0.5), indexing="ij")).reshape(3, -1).T
+    assert 0.9 < _in_view(p, corners).max() <= 1.0
+    with pytest.raises(ValueError, match="upper >= lower"):
+        fit_camera(p, (1, 1, 1), (0, 0, 0))
     p.close()
 
 
