@@ -87,3 +87,19 @@ def test_interact_live_hands_over_to_ipywidgets(monkeypatch):
     monkeypatch.setattr(ipywidgets, "interact", lambda f, **controls: seen.append(sorted(controls)) or "widget")
     assert interact(lambda a: None, draw_headless=False, a=ipywidgets.IntSlider(value=1)) == "widget"
     assert seen == [["a"]]
+
+
+def test_live_jupyter_views_render_server_side(monkeypatch):
+    """The trame 'server' view fetches no data arrays from the kernel, the 'trame' default does (and a
+    late iframe got KeyError tracebacks from trame_vtk's array cache); headless runs stay static."""
+    from priors3d.viz import scenes
+
+    monkeypatch.delenv("PYVISTA_JUPYTER_BACKEND", raising=False)
+    monkeypatch.delenv("CI", raising=False)
+    monkeypatch.setenv("JPY_SESSION_NAME", "/tmp/lesson.ipynb")
+    monkeypatch.setattr(scenes, "_in_kernel", lambda: True)
+    assert scenes.jupyter_backend() == "server"
+    monkeypatch.setenv("CI", "true")
+    assert scenes.jupyter_backend() == "static"
+    monkeypatch.setenv("PYVISTA_JUPYTER_BACKEND", "client")
+    assert scenes.jupyter_backend() == "client"
