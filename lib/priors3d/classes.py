@@ -27,7 +27,7 @@ __all__ = [
     "class_by_name",
     "thing_index",
     "semantic_id",
-    "colour_table",
+    "color_table",
 ]
 
 
@@ -38,13 +38,13 @@ class SemanticClass:
     Attributes:
         id: semantic id (0 = void).
         name: lower-case name.
-        colour: RGB in [0, 255] used by every figure and 3D view.
+        color: RGB in [0, 255] used by every figure and 3D view.
         is_thing: True for object classes with instances, False for stuff and void.
     """
 
     id: int
     name: str
-    colour: tuple[int, int, int]
+    color: tuple[int, int, int]
     is_thing: bool
 
 
@@ -93,6 +93,6 @@ def semantic_id(thing_idx: int) -> int:
     return _THING_IDS[thing_idx]
 
 
-def colour_table() -> np.ndarray:
+def color_table() -> np.ndarray:
     """Colours indexed by semantic id: (len(CLASSES), 3) uint8 array, row i = colour of id i."""
-    return np.array([c.colour for c in CLASSES], dtype=np.uint8)
+    return np.array([c.color for c in CLASSES], dtype=np.uint8)

@@ -9,7 +9,7 @@ def test_ids_are_contiguous_and_unique():
     ids = [c.id for c in classes.CLASSES]
     assert ids == list(range(len(ids)))
     assert len({c.name for c in classes.CLASSES}) == len(ids)
-    assert len({c.colour for c in classes.CLASSES}) == len(ids)
+    assert len({c.color for c in classes.CLASSES}) == len(ids)
 
 
 def test_things_are_the_eight_revealnet_classes():
@@ -20,9 +20,9 @@ def test_things_are_the_eight_revealnet_classes():
 
 
 def test_colour_table_rows_follow_ids():
-    table = classes.colour_table()
+    table = classes.color_table()
     assert table.shape == (len(classes.CLASSES), 3)
-    assert tuple(table[classes.class_by_name("chair").id]) == classes.class_by_name("chair").colour
+    assert tuple(table[classes.class_by_name("chair").id]) == classes.class_by_name("chair").color
 
 
 def test_bad_lookups_raise():

@@ -15,7 +15,7 @@ from priors3d.cli import main
 from priors3d.data.prepare import LABEL_FILL_VOXELS, frame_semantic_labels
 from priors3d.data.scan import load_scan
 from priors3d.eval.semantic import confusion_matrix, mean_iou, pixel_accuracy, semantic_iou
-from priors3d.nn.enet import COLOUR_MEAN, COLOUR_STD, Bottleneck, ENetEncoder, InitialBlock
+from priors3d.nn.enet import COLOR_MEAN, COLOR_STD, Bottleneck, ENetEncoder, InitialBlock
 from priors3d.synth.build import PRESETS, build_scan, sample_scan_room
 from priors3d.synth.rooms import build_room
 from priors3d.synth.scanner import scene_from_objects
@@ -108,7 +108,7 @@ def test_normalize_and_input_checks():
     images = np.random.default_rng(0).integers(0, 256, (2, 5, 6, 3), dtype=np.uint8)
     x = model.normalize(images)
     assert x.shape == (2, 3, 5, 6) and x.dtype == torch.float32
-    expected = (images[1, 3, 4, 2] / 255.0 - COLOUR_MEAN[2]) / COLOUR_STD[2]
+    expected = (images[1, 3, 4, 2] / 255.0 - COLOR_MEAN[2]) / COLOR_STD[2]
     assert float(x[1, 2, 3, 4]) == pytest.approx(expected, rel=1e-5)
     as_float = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
     assert torch.allclose(model.normalize(as_float), x)

@@ -220,7 +220,7 @@ def test_bad_rng_and_bad_params():
     with pytest.raises(ValueError, match="seat_height"):
         build_furniture(FurnitureSpec.from_dict({**spec.to_dict(), "params": params}))
     with pytest.raises(ValueError, match="fabric"):
-        build_furniture(FurnitureSpec.from_dict({**spec.to_dict(), "colours": {}}))
+        build_furniture(FurnitureSpec.from_dict({**spec.to_dict(), "colors": {}}))
     with pytest.raises(ValueError, match="seed"):
         FurnitureSpec.from_dict({**spec.to_dict(), "seed": -3})
     with pytest.raises(ValueError, match="missing keys"):

@@ -232,12 +232,12 @@ def test_bad_spec_fields_raise():
     good = sample_room(0).to_dict()
     with pytest.raises(ValueError, match="height"):
         SceneSpec.from_dict({**good, "height": -1.0})
-    with pytest.raises(ValueError, match="floor_colour"):
-        SceneSpec.from_dict({**good, "floor_colour": [300, 0, 0]})
+    with pytest.raises(ValueError, match="floor_color"):
+        SceneSpec.from_dict({**good, "floor_color": [300, 0, 0]})
     with pytest.raises(ValueError, match="missing keys"):
         SceneSpec.from_dict({k: v for k, v in good.items() if k != "size"})
     with pytest.raises(ValueError, match="objects"):
-        SceneSpec(size=(4, 4), height=2.5, floor_colour=(1, 2, 3), wall_colour=(1, 2, 3), objects=["chair"])
+        SceneSpec(size=(4, 4), height=2.5, floor_color=(1, 2, 3), wall_color=(1, 2, 3), objects=["chair"])
     with pytest.raises(TypeError, match="spec"):
         build_room("room")
 

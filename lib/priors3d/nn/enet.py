@@ -40,8 +40,8 @@ from torch import nn
 from ..validation import check_int
 
 __all__ = [
-    "COLOUR_MEAN",
-    "COLOUR_STD",
+    "COLOR_MEAN",
+    "COLOR_STD",
     "DEFAULT_WIDTHS",
     "DEFAULT_STAGE2",
     "OUTPUT_STRIDE",
@@ -52,8 +52,8 @@ __all__ = [
 #: Per-channel RGB mean and standard deviation of the images in [0, 1], measured over all 6400 frames
 #: of the compact synthetic training split (``make-data --preset compact --seed 0``, 160 scans x 40
 #: frames). Fixed constants, so a trained encoder never depends on the data it is later applied to.
-COLOUR_MEAN = (0.654, 0.598, 0.540)
-COLOUR_STD = (0.220, 0.243, 0.265)
+COLOR_MEAN = (0.654, 0.598, 0.540)
+COLOR_STD = (0.220, 0.243, 0.265)
 #: Channels after the initial block, stage 1 and stage 2 (ENet and the dissertation: 16, 64, 128).
 DEFAULT_WIDTHS = (16, 32, 64)
 #: Stage-2 bottlenecks in order: "regular", "dilatedN" (3x3 with dilation N), "asymmetricK"
@@ -195,9 +195,9 @@ class ENetEncoder(nn.Module):
         self.stage2 = nn.Sequential(Bottleneck(w1, w2, "downsample", dropout[1]),
                                     *[Bottleneck(w2, w2, kind, dropout[1]) for kind in stage2])
         self.classifier = nn.Conv2d(w2, num_classes, 1)
-        self.register_buffer("mean", torch.tensor(COLOUR_MEAN, dtype=torch.float32).view(1, 3, 1, 1),
+        self.register_buffer("mean", torch.tensor(COLOR_MEAN, dtype=torch.float32).view(1, 3, 1, 1),
                              persistent=False)
-        self.register_buffer("std", torch.tensor(COLOUR_STD, dtype=torch.float32).view(1, 3, 1, 1),
+        self.register_buffer("std", torch.tensor(COLOR_STD, dtype=torch.float32).view(1, 3, 1, 1),
                              persistent=False)
 
     # --- configuration ---------------------------------------------------------------------------
@@ -222,7 +222,7 @@ class ENetEncoder(nn.Module):
 
     # --- input ---------------------------------------------------------------------------------------
     def normalize(self, images) -> torch.Tensor:
-        """Images -> the network's input, ``(rgb - COLOUR_MEAN) / COLOUR_STD`` per channel.
+        """Images -> the network's input, ``(rgb - COLOR_MEAN) / COLOR_STD`` per channel.
 
         Args:
             images: uint8 (B, H, W, 3) or (H, W, 3) colour images (numpy or torch, channels last, as

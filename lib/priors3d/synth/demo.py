@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from ..geometry import VoxelGrid, look_at
-from .rooms import SceneObject, coloured_box
+from .rooms import SceneObject, colored_box
 
 __all__ = ["demo_room", "demo_grid", "demo_trajectory", "ROOM_SIZE"]
 
@@ -35,25 +35,25 @@ def demo_room() -> list[SceneObject]:
     """The demo room's meshes: floor, four walls (stuff) and four objects (things, ids 1..4)."""
     sx, sy, sz = ROOM_SIZE
     t = 0.1  # wall thickness, outside the room's interior
-    floor = coloured_box((-t, -t, -t), (sx + t, sy + t, 0.0), (150, 140, 120))
+    floor = colored_box((-t, -t, -t), (sx + t, sy + t, 0.0), (150, 140, 120))
     walls = _merge([
-        coloured_box((-t, -t, 0), (0, sy + t, sz), (200, 200, 190)),
-        coloured_box((sx, -t, 0), (sx + t, sy + t, sz), (200, 200, 190)),
-        coloured_box((0, -t, 0), (sx, 0, sz), (190, 195, 200)),
-        coloured_box((0, sy, 0), (sx, sy + t, sz), (190, 195, 200)),
+        colored_box((-t, -t, 0), (0, sy + t, sz), (200, 200, 190)),
+        colored_box((sx, -t, 0), (sx + t, sy + t, sz), (200, 200, 190)),
+        colored_box((0, -t, 0), (sx, 0, sz), (190, 195, 200)),
+        colored_box((0, sy, 0), (sx, sy + t, sz), (190, 195, 200)),
     ])
     wood = (150, 100, 60)
-    table = _merge([coloured_box((1.6, 2.0, 0.70), (3.0, 2.9, 0.75), wood)] + [
-        coloured_box((x, y, 0.0), (x + 0.06, y + 0.06, 0.70), wood) for x in (1.65, 2.89) for y in (2.05, 2.79)
+    table = _merge([colored_box((1.6, 2.0, 0.70), (3.0, 2.9, 0.75), wood)] + [
+        colored_box((x, y, 0.0), (x + 0.06, y + 0.06, 0.70), wood) for x in (1.65, 2.89) for y in (2.05, 2.79)
     ])
     red = (170, 40, 40)
-    chair = _merge([coloured_box((2.05, 1.35, 0.42), (2.50, 1.80, 0.47), red),
-                    coloured_box((2.05, 1.30, 0.47), (2.50, 1.35, 0.95), red)] + [
-        coloured_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.42), (60, 60, 60)) for x in (2.06, 2.45) for y in (1.36, 1.75)
+    chair = _merge([colored_box((2.05, 1.35, 0.42), (2.50, 1.80, 0.47), red),
+                    colored_box((2.05, 1.30, 0.47), (2.50, 1.35, 0.95), red)] + [
+        colored_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.42), (60, 60, 60)) for x in (2.06, 2.45) for y in (1.36, 1.75)
     ])
-    cabinet = _merge([coloured_box((0.0, 3.6, 0.0), (0.5, 4.8, 1.1), (230, 230, 225)),
-                      coloured_box((0.5, 3.7, 0.5), (0.53, 3.75, 0.7), (80, 80, 80)),
-                      coloured_box((0.5, 4.65, 0.5), (0.53, 4.7, 0.7), (80, 80, 80))])
+    cabinet = _merge([colored_box((0.0, 3.6, 0.0), (0.5, 4.8, 1.1), (230, 230, 225)),
+                      colored_box((0.5, 3.7, 0.5), (0.53, 3.75, 0.7), (80, 80, 80)),
+                      colored_box((0.5, 4.65, 0.5), (0.53, 4.7, 0.7), (80, 80, 80))])
     trash = _cylinder((4.4, 0.6), 0.18, 0.45, (60, 120, 70))
     return [
         SceneObject("floor", 0, floor),

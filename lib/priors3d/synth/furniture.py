@@ -185,7 +185,7 @@ class FurnitureSpec:
         params: dimensions in metres (``width``, ``depth``, ``height`` of the local box, plus the
             class's own parameters of :data:`PARAM_RANGES` and small integer counts such as
             ``num_planks``); floats and ints only.
-        colours: base colour per material, e.g. ``{"paint": [236, 236, 232], "handle": [...]}``,
+        colors: base colour per material, e.g. ``{"paint": [236, 236, 232], "handle": [...]}``,
             RGB ints in 0..255.
         rotation_quarter_turns: 0..3, counter-clockwise quarter turns about +z.
         position: (x, y) of the footprint's centre in the world, metres.
@@ -195,7 +195,7 @@ class FurnitureSpec:
 
     class_name: str
     params: dict = field(default_factory=dict)
-    colours: dict = field(default_factory=dict)
+    colors: dict = field(default_factory=dict)
     rotation_quarter_turns: int = 0
     position: tuple[float, float] = (0.0, 0.0)
     z_offset: float = 0.0
@@ -219,8 +219,8 @@ class FurnitureSpec:
         self.seed = int(self.seed)
         if not isinstance(self.params, dict):
             raise ValueError(f"params must be a dict, got {type(self.params).__name__}")
-        if not isinstance(self.colours, dict):
-            raise ValueError(f"colours must be a dict, got {type(self.colours).__name__}")
+        if not isinstance(self.colors, dict):
+            raise ValueError(f"colors must be a dict, got {type(self.colors).__name__}")
 
     # -- geometry of the box, without building the mesh
     def size(self) -> tuple[float, float, float]:
@@ -251,7 +251,7 @@ class FurnitureSpec:
         return {
             "class_name": self.class_name,
             "params": {k: (int(v) if isinstance(v, numbers.Integral) else float(v)) for k, v in self.params.items()},
-            "colours": {k: [int(c) for c in v] for k, v in self.colours.items()},
+            "colors": {k: [int(c) for c in v] for k, v in self.colors.items()},
             "rotation_quarter_turns": int(self.rotation_quarter_turns),
             "position": [float(self.position[0]), float(self.position[1])],
             "z_offset": float(self.z_offset),
@@ -261,11 +261,11 @@ class FurnitureSpec:
     @classmethod
     def from_dict(cls, data: dict) -> FurnitureSpec:
         """Inverse of :meth:`to_dict`; raises ValueError naming a missing or unknown key."""
-        check_keys(data, {"class_name", "params", "colours", "rotation_quarter_turns", "position", "z_offset", "seed"})
+        check_keys(data, {"class_name", "params", "colors", "rotation_quarter_turns", "position", "z_offset", "seed"})
         return cls(
             class_name=data["class_name"],
             params=dict(data["params"]),
-            colours={k: [int(c) for c in v] for k, v in data["colours"].items()},
+            colors={k: [int(c) for c in v] for k, v in data["colors"].items()},
             rotation_quarter_turns=data["rotation_quarter_turns"],
             position=tuple(data["position"]),
             z_offset=data["z_offset"],
@@ -293,7 +293,7 @@ def _uniform(rng: np.random.Generator, class_name: str, key: str) -> float:
     return float(rng.uniform(lo, hi))
 
 
-def _pick_colour(rng: np.random.Generator, palette: dict) -> list[int]:
+def _pick_color(rng: np.random.Generator, palette: dict) -> list[int]:
     names = sorted(palette)
     base = np.asarray(palette[names[int(rng.integers(len(names)))]], dtype=float)
     return [int(c) for c in np.clip(np.rint(base + rng.normal(0.0, _SAMPLE_JITTER, 3)), 0, 255)]
@@ -326,7 +326,7 @@ def sample_furniture(
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     params = {key: _uniform(rng, class_name, key) for key in PARAM_RANGES[class_name]}
     pal = PALETTES[class_name]
-    colours = {material: _pick_colour(rng, pal[material]) for material in sorted(pal)}
+    colors = {material: _pick_color(rng, pal[material]) for material in sorted(pal)}
     if class_name == "table":
         params["num_planks"] = int(rng.integers(3, 7))
     elif class_name == "sofa":
@@ -342,7 +342,7 @@ def sample_furniture(
     elif class_name == "trashbin":
         params["depth"] = params["width"]
     seed = int(rng.integers(0, 2**31 - 1))
-    return FurnitureSpec(class_name, params, colours, rotation_quarter_turns, tuple(position), z_offset, seed)
+    return FurnitureSpec(class_name, params, colors, rotation_quarter_turns, tuple(position), z_offset, seed)
 
 
 # --- primitives (local frame) ------------------------------------------------------------------------------
@@ -580,14 +580,14 @@ def build_furniture_parts(spec: FurnitureSpec) -> list[tuple[str, trimesh.Trimes
     if not isinstance(spec, FurnitureSpec):
         raise TypeError(f"spec must be a FurnitureSpec, got {type(spec).__name__}")
     _check_class_name(spec.class_name)
-    colours = {}
+    colors = {}
     for material in _MATERIALS[spec.class_name]:
-        rgb = spec.colours.get(material)
+        rgb = spec.colors.get(material)
         if rgb is None or np.shape(rgb) != (3,):
             raise ValueError(f"colours[{material!r}] of a {spec.class_name} must be an RGB triple; got {rgb!r}")
-        colours[material] = [float(v) for v in rgb]
+        colors[material] = [float(v) for v in rgb]
     parts = _Parts(np.random.default_rng(spec.seed))
-    _BUILDERS[spec.class_name](spec.params, colours, parts)
+    _BUILDERS[spec.class_name](spec.params, colors, parts)
     transform = _world_transform(spec)
     for _, mesh in parts.items:
         mesh.apply_transform(transform)

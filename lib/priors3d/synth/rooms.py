@@ -83,7 +83,7 @@ __all__ = [
     "RoomSamplingError",
     "sample_room",
     "build_room",
-    "coloured_box",
+    "colored_box",
     "front_direction",
     "ROOM_SIZE_RANGE",
     "WALL_HEIGHT_RANGE",
@@ -123,7 +123,7 @@ FLOOR_PALETTE = {"oak": (150, 110, 70), "birch": (195, 165, 125), "grey_tile": (
                  "blue_carpet": (105, 115, 135), "terracotta": (165, 95, 65)}
 WALL_PALETTE = {"white": (236, 236, 230), "cream": (236, 226, 200), "pale_grey": (210, 212, 216),
                 "pale_blue": (200, 214, 230), "sage": (200, 214, 194)}
-_COLOUR_JITTER = 6.0
+_COLOR_JITTER = 6.0
 _X_WALL_SHADE = 0.94  # walls at x = 0 and x = sx are this much darker
 
 # Front direction (local -y) after q counter-clockwise quarter turns about +z.
@@ -183,7 +183,7 @@ class SceneSpec:
     Attributes:
         size: interior (sx, sy) in metres; the interior is ``[0, sx] x [0, sy]``.
         height: wall height in metres.
-        floor_colour, wall_colour: RGB ints in 0..255.
+        floor_color, wall_color: RGB ints in 0..255.
         objects: the furniture, in instance order (instance id = index + 1).
         seed: the seed :func:`sample_room` drew the room with (``sample_room(seed, ...)`` with the same
             other arguments gives the same spec again); 0 for hand-made specs.
@@ -191,8 +191,8 @@ class SceneSpec:
 
     size: tuple[float, float]
     height: float
-    floor_colour: tuple[int, int, int]
-    wall_colour: tuple[int, int, int]
+    floor_color: tuple[int, int, int]
+    wall_color: tuple[int, int, int]
     objects: list = field(default_factory=list)
     seed: int = 0
 
@@ -201,8 +201,8 @@ class SceneSpec:
             raise ValueError(f"size={self.size!r} must be two numbers (sx, sy) in metres")
         self.size = (check_positive("size[0]", self.size[0], "metres"), check_positive("size[1]", self.size[1], "metres"))
         self.height = check_positive("height", self.height, "metres")
-        self.floor_colour = _check_rgb(self.floor_colour, "floor_colour")
-        self.wall_colour = _check_rgb(self.wall_colour, "wall_colour")
+        self.floor_color = _check_rgb(self.floor_color, "floor_color")
+        self.wall_color = _check_rgb(self.wall_color, "wall_color")
         if not isinstance(self.objects, (list, tuple)):
             raise ValueError(f"objects must be a list of FurnitureSpec, got {type(self.objects).__name__}")
         for i, obj in enumerate(self.objects):
@@ -230,8 +230,8 @@ class SceneSpec:
         return {
             "size": [float(self.size[0]), float(self.size[1])],
             "height": float(self.height),
-            "floor_colour": [int(c) for c in self.floor_colour],
-            "wall_colour": [int(c) for c in self.wall_colour],
+            "floor_color": [int(c) for c in self.floor_color],
+            "wall_color": [int(c) for c in self.wall_color],
             "objects": [obj.to_dict() for obj in self.objects],
             "seed": int(self.seed),
         }
@@ -239,12 +239,12 @@ class SceneSpec:
     @classmethod
     def from_dict(cls, data: dict) -> SceneSpec:
         """Inverse of :meth:`to_dict`; raises ValueError naming missing or unknown keys."""
-        check_keys(data, {"size", "height", "floor_colour", "wall_colour", "objects", "seed"})
+        check_keys(data, {"size", "height", "floor_color", "wall_color", "objects", "seed"})
         return cls(
             size=tuple(data["size"]),
             height=data["height"],
-            floor_colour=tuple(data["floor_colour"]),
-            wall_colour=tuple(data["wall_colour"]),
+            floor_color=tuple(data["floor_color"]),
+            wall_color=tuple(data["wall_color"]),
             objects=[FurnitureSpec.from_dict(obj) for obj in data["objects"]],
             seed=data["seed"],
         )
@@ -260,7 +260,7 @@ class SceneSpec:
 
 
 # --- building -------------------------------------------------------------------------------------------
-def coloured_box(lower, upper, rgb) -> trimesh.Trimesh:
+def colored_box(lower, upper, rgb) -> trimesh.Trimesh:
     """A closed box spanning [lower, upper] (metres) with uniform uint8 RGBA vertex colour ``rgb``."""
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     mesh = trimesh.creation.box(extents=upper - lower)
@@ -283,13 +283,13 @@ def build_room(spec: SceneSpec) -> list[SceneObject]:
     if not isinstance(spec, SceneSpec):
         raise TypeError(f"spec must be a SceneSpec, got {type(spec).__name__}")
     (sx, sy), sz, t = spec.size, spec.height, WALL_THICKNESS
-    floor = coloured_box((-t, -t, -t), (sx + t, sy + t, 0.0), spec.floor_colour)
-    x_wall = tuple(int(round(c * _X_WALL_SHADE)) for c in spec.wall_colour)
+    floor = colored_box((-t, -t, -t), (sx + t, sy + t, 0.0), spec.floor_color)
+    x_wall = tuple(int(round(c * _X_WALL_SHADE)) for c in spec.wall_color)
     walls = trimesh.util.concatenate([
-        coloured_box((-t, -t, 0.0), (0.0, sy + t, sz), x_wall),
-        coloured_box((sx, -t, 0.0), (sx + t, sy + t, sz), x_wall),
-        coloured_box((0.0, -t, 0.0), (sx, 0.0, sz), spec.wall_colour),
-        coloured_box((0.0, sy, 0.0), (sx, sy + t, sz), spec.wall_colour),
+        colored_box((-t, -t, 0.0), (0.0, sy + t, sz), x_wall),
+        colored_box((sx, -t, 0.0), (sx + t, sy + t, sz), x_wall),
+        colored_box((0.0, -t, 0.0), (sx, 0.0, sz), spec.wall_color),
+        colored_box((0.0, sy, 0.0), (sx, sy + t, sz), spec.wall_color),
     ])
     scene = [SceneObject("floor", 0, floor), SceneObject("wall", 0, walls)]
     scene += [SceneObject(obj.class_name, i + 1, build_furniture(obj)) for i, obj in enumerate(spec.objects)]
@@ -477,10 +477,10 @@ def _place_display(table: FurnitureSpec, chair_sides: list, rng) -> FurnitureSpe
     return None
 
 
-def _sample_colour(rng, palette: dict) -> tuple[int, int, int]:
+def _sample_color(rng, palette: dict) -> tuple[int, int, int]:
     names = sorted(palette)
     base = np.asarray(palette[names[int(rng.integers(len(names)))]], dtype=float)
-    return tuple(int(c) for c in np.clip(np.rint(base + rng.normal(0.0, _COLOUR_JITTER, 3)), 0, 255))
+    return tuple(int(c) for c in np.clip(np.rint(base + rng.normal(0.0, _COLOR_JITTER, 3)), 0, 255))
 
 
 def _try_room(rng, n: int, size, height, leads: list, weights: np.ndarray, classes: set):
@@ -489,7 +489,7 @@ def _try_room(rng, n: int, size, height, leads: list, weights: np.ndarray, class
         size = (float(rng.uniform(*ROOM_SIZE_RANGE)), float(rng.uniform(*ROOM_SIZE_RANGE)))
     if height is None:
         height = float(rng.uniform(*WALL_HEIGHT_RANGE))
-    floor_colour, wall_colour = _sample_colour(rng, FLOOR_PALETTE), _sample_colour(rng, WALL_PALETTE)
+    floor_color, wall_color = _sample_color(rng, FLOOR_PALETTE), _sample_color(rng, WALL_PALETTE)
     layout = _Layout(size)
     objects, failures, group = [], 0, 0
     while len(objects) < n:
@@ -519,7 +519,7 @@ def _try_room(rng, n: int, size, height, leads: list, weights: np.ndarray, class
             display = _place_display(placed, sides, rng)
             if display is not None:
                 objects.append(display)
-    return SceneSpec(size=size, height=height, floor_colour=floor_colour, wall_colour=wall_colour,
+    return SceneSpec(size=size, height=height, floor_color=floor_color, wall_color=wall_color,
                      objects=objects)
 
 

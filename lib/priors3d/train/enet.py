@@ -100,18 +100,18 @@ def load_frames(data_dir, split: str, progress: bool = False) -> tuple[np.ndarra
         names of the scans they come from; F = the split's total number of frames.
     """
     paths = split_paths(data_dir, split)
-    colours, labels, names = [], [], []
+    colors, labels, names = [], [], []
     for path in tqdm(paths, desc=f"2D labels ({split})", unit="scan", disable=not progress):
         scan = load_scan(path)
-        if colours and scan.color.shape[1:] != colours[0].shape[1:]:
+        if colors and scan.color.shape[1:] != colors[0].shape[1:]:
             raise ValueError(f"{path}: frames of {scan.color.shape[2]} x {scan.color.shape[1]} pixels, but the "
-                             f"split's first scan has {colours[0].shape[2]} x {colours[0].shape[1]}")
-        colours.append(scan.color)
+                             f"split's first scan has {colors[0].shape[2]} x {colors[0].shape[1]}")
+        colors.append(scan.color)
         labels.append(frame_semantic_labels(scan))
         names.append(scan.name)
-    if not colours:
+    if not colors:
         return np.zeros((0, 0, 0, 3), np.uint8), np.zeros((0, 0, 0), np.uint8), []
-    return np.concatenate(colours), np.concatenate(labels), names
+    return np.concatenate(colors), np.concatenate(labels), names
 
 
 def class_weights(labels: np.ndarray, num_classes: int) -> torch.Tensor:
@@ -155,11 +155,11 @@ def _loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor) -> 
 
 
 @torch.no_grad()
-def evaluate_enet(model: ENetEncoder, colour: np.ndarray, labels: np.ndarray, batch_size: int = 40) -> dict:
+def evaluate_enet(model: ENetEncoder, color: np.ndarray, labels: np.ndarray, batch_size: int = 40) -> dict:
     """2D segmentation quality of ``model`` on frames with labels (eval mode, no gradients).
 
     Args:
-        model: an :class:`ENetEncoder`; colour: (F, H, W, 3) uint8; labels: (F, H, W) uint8 (0 = void,
+        model: an :class:`ENetEncoder`; color: (F, H, W, 3) uint8; labels: (F, H, W) uint8 (0 = void,
             not counted); batch_size: frames per forward pass.
     Returns:
         ``{"miou": float, "pixel_accuracy": float, "iou": {class name: IoU or None}, "frames": F,
@@ -167,17 +167,17 @@ def evaluate_enet(model: ENetEncoder, colour: np.ndarray, labels: np.ndarray, ba
         ground truth or prediction, IoUs of absent classes are None (NaN in the maths); miou and
         pixel_accuracy are None when there is no labelled pixel (e.g. F = 0).
     """
-    colour, labels = np.asarray(colour), np.asarray(labels)
-    if colour.dtype != np.uint8 or colour.ndim != 4 or colour.shape[-1] != 3:
-        raise ValueError(f"colour must be (F, H, W, 3) uint8, got {colour.shape} {colour.dtype}")
-    if labels.dtype != np.uint8 or labels.shape != colour.shape[:3]:
-        raise ValueError(f"labels must be (F, H, W) = {colour.shape[:3]} uint8, got {labels.shape} {labels.dtype}")
+    color, labels = np.asarray(color), np.asarray(labels)
+    if color.dtype != np.uint8 or color.ndim != 4 or color.shape[-1] != 3:
+        raise ValueError(f"color must be (F, H, W, 3) uint8, got {color.shape} {color.dtype}")
+    if labels.dtype != np.uint8 or labels.shape != color.shape[:3]:
+        raise ValueError(f"labels must be (F, H, W) = {color.shape[:3]} uint8, got {labels.shape} {labels.dtype}")
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     conf = np.zeros((model.num_classes, model.num_classes), np.int64)
-    for start in range(0, len(colour), batch_size):
-        pred = model.predict(model.normalize(colour[start:start + batch_size]))
+    for start in range(0, len(color), batch_size):
+        pred = model.predict(model.normalize(color[start:start + batch_size]))
         gt = torch.from_numpy(labels[start:start + batch_size]).to(device)
         conf += confusion_matrix(pred, gt, model.num_classes, ignore_index=0)
     model.train(was_training)
@@ -187,7 +187,7 @@ def evaluate_enet(model: ENetEncoder, colour: np.ndarray, labels: np.ndarray, ba
         "miou": float(np.nanmean(chosen)) if np.isfinite(chosen).any() else None,
         "pixel_accuracy": None if conf.sum() == 0 else pixel_accuracy(conf),
         "iou": {CLASSES[c].name: (None if math.isnan(iou[c]) else float(iou[c])) for c in EVAL_CLASS_IDS},
-        "frames": int(len(colour)),
+        "frames": int(len(color)),
         "pixels": int(conf.sum()),
     }
 
@@ -234,8 +234,8 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
     path = out / CHECKPOINT_NAME
     check_checkpoint_free(path, resume, overwrite)  # before loading the frames
 
-    colour, labels, train_names = load_frames(data_dir, "train", progress)
-    if len(colour) == 0:
+    color, labels, train_names = load_frames(data_dir, "train", progress)
+    if len(color) == 0:
         raise ValueError(f"data_dir={str(data_dir)!r}: the train split holds no frames")
     torch.manual_seed(seed)
     model = ENetEncoder().to(device)
@@ -249,8 +249,8 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
     data_seconds = time.perf_counter() - clock
 
     def batch(step: int):
-        frames, flips = _batch(step, seed, len(colour), batch_size)
-        images = model.normalize(colour[frames])
+        frames, flips = _batch(step, seed, len(color), batch_size)
+        images = model.normalize(color[frames])
         target = torch.from_numpy(labels[frames]).to(device).long()
         flip = torch.from_numpy(flips).to(device)
         return (torch.where(flip[:, None, None, None], images.flip(-1), images),
@@ -267,12 +267,12 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
                        desc="train ENet (2D)")
     start, log = run.resumed_from, run.log
     train_seconds = time.perf_counter() - clock
-    train_frames = len(colour)
-    del colour, labels
+    train_frames = len(color)
+    del color, labels
 
     clock = time.perf_counter()
-    val_colour, val_labels, val_names = load_frames(data_dir, "val", progress)
-    metrics = evaluate_enet(model, val_colour, val_labels)
+    val_color, val_labels, val_names = load_frames(data_dir, "val", progress)
+    metrics = evaluate_enet(model, val_color, val_labels)
     eval_seconds = time.perf_counter() - clock
     result = {
         **metrics, "split": "val", "val_scans": len(val_names), "steps": steps, "resumed_from": start,
