@@ -19,13 +19,7 @@ from priors3d.eval import (
     write_predictions,
 )
 from priors3d.eval.benchmark_files import MissingPredictionsWarning
-
-
-def masks_of(v, *element_lists):
-    m = np.zeros((len(element_lists), v), dtype=bool)
-    for k, elements in enumerate(element_lists):
-        m[k, list(elements)] = True
-    return m
+from test_eval_instances import masks_of  # the tests' one helper for masks (pytest puts tests/unit on the path)
 
 
 def test_import_priors3d_eval_loads_neither_open3d_nor_trimesh():
