@@ -3,8 +3,10 @@ bottom in QUICK mode through papermill (its own asserts check what it teaches), 
 free of warnings, and its student copy stubs each exercise solution."""
 
 import json
+import os
 import re
 import subprocess
+import tempfile
 from pathlib import Path
 
 import nbformat
@@ -63,6 +65,7 @@ def test_structure(path):
 def test_executes_in_quick_mode(path, tmp_path):
     out = tmp_path / path.name
     metrics = tmp_path / "metrics.json"
+    temp_before = set(os.listdir(tempfile.gettempdir()))
     papermill.execute_notebook(
         str(path), str(out), kernel_name="priors3d", cwd=str(NOTEBOOK_DIR), progress_bar=False,
         parameters={"QUICK": True, "METRICS_PATH": str(metrics)}, execution_timeout=CELL_TIMEOUT_S,
@@ -74,6 +77,8 @@ def test_executes_in_quick_mode(path, tmp_path):
             assert "Warning" not in text, f"cell {i} printed a warning:\n{text[:500]}"
             assert output.get("output_type") != "error"
     assert metrics.exists(), "the notebook records its measured figures when METRICS_PATH is set"
+    left = sorted(n for n in set(os.listdir(tempfile.gettempdir())) - temp_before if n.startswith("priors3d"))
+    assert not left, f"the notebook left {left} in the temporary directory"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=IDS)
