@@ -202,9 +202,12 @@ def test_ctrl_c_stops_promptly_keeps_finished_scans_and_prints_the_resume_comman
     total = 4
     command = [sys.executable, "-m", "priors3d", "make-data", "--preset", "tiny", "--out", str(out),
                "--counts", f"{total},0,0", "--workers", "2", "--no-progress"]
-    # A session of its own: Ctrl-C in a terminal signals the whole process group, workers included.
+    # A session of its own: Ctrl-C in a terminal signals the whole process group, workers included. The
+    # child gets the default SIGINT disposition: a shell's background job (`make test &`) ignores SIGINT,
+    # and a Python started with SIGINT ignored keeps ignoring it, as a terminal user never sees.
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, cwd=tmp_path)
+                            start_new_session=True, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while not list((out / "train").glob("train_*.json")):  # the sidecar: one scan is complete

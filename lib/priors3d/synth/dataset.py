@@ -428,8 +428,9 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
                             tmp.unlink(missing_ok=True)
                 raise
             pool.shutdown(wait=True)
-    except KeyboardInterrupt:
-        raise GenerationInterrupted(out_dir, len(stats), len(jobs)) from None
+    except KeyboardInterrupt:  # count the scans on disk: a worker may have finished one whose result never came back
+        done = len(set(stats) | {job["name"] for job in jobs if is_valid_scan(Path(job["path"]))})
+        raise GenerationInterrupted(out_dir, done, len(jobs)) from None
     finally:
         bar.close()
     wall = time.perf_counter() - start
