@@ -82,6 +82,8 @@ __all__ = [
 ]
 
 SCAN_SCHEMA_VERSION = 1
+#: The ``format`` of a scan's header and sidecar.
+SCAN_FORMAT = "priors3d.scan"
 REGENERATE_HINT = "regenerate it with `python -m priors3d make-data ...`"
 
 _THING_IDS = np.array([c.id for c in CLASSES if c.is_thing], dtype=np.int64)
@@ -447,14 +449,14 @@ def save_scan(scan: Scan, path) -> Path:
     scan.validate()
     arrays = _to_arrays(scan)
     header = {
-        "format": "priors3d.scan", "schema_version": SCAN_SCHEMA_VERSION, "name": scan.name,
+        "format": SCAN_FORMAT, "schema_version": SCAN_SCHEMA_VERSION, "name": scan.name,
         "grid": _grid_dict(scan.grid), "meta": scan.meta, "keys": sorted(list(arrays) + ["header"]),
     }
     arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True, allow_nan=False).encode("utf-8"), np.uint8)
     save_npz(path, arrays)
     semantic_counts = np.bincount(scan.semantic.ravel(), minlength=len(CLASSES))
     write_json(sidecar_path(path), {
-        "format": "priors3d.scan", "schema_version": SCAN_SCHEMA_VERSION, "name": scan.name,
+        "format": SCAN_FORMAT, "schema_version": SCAN_SCHEMA_VERSION, "name": scan.name,
         "npz": path.name, "npz_sha256": sha256_file(path), "npz_bytes": path.stat().st_size,
         "grid": _grid_dict(scan.grid),
         "counts": {"instances": scan.num_instances, "frames": scan.num_frames,

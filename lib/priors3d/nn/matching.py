@@ -60,20 +60,23 @@ class Matcher:
                 on ties); all -1 when G == 0.
             labels: (N,) int8, the label of the interval of the column's best IoU; G == 0 counts as IoU 0.
         """
-        if not isinstance(iou, torch.Tensor) or iou.ndim != 2:
-            raise ValueError(f"iou must be a (G, N) tensor, got {getattr(iou, 'shape', type(iou).__name__)}")
-        num_gt, num_candidates = iou.shape
-        if num_gt == 0:
-            best_iou = iou.new_zeros(num_candidates)
-            matched_gt = torch.full((num_candidates,), -1, dtype=torch.long, device=iou.device)
-        else:
-            best_iou, matched_gt = iou.max(dim=0)
+        best_iou, matched_gt = self.best(iou)
         labels = self.label(best_iou)
+        num_gt, num_candidates = iou.shape
         if self.allow_low_quality and num_gt > 0 and num_candidates > 0:
             per_gt_best = iou.max(dim=1, keepdim=True).values
             is_best = (iou == per_gt_best) & (per_gt_best > 0)
             labels[is_best.any(dim=0)] = POSITIVE
         return matched_gt, labels
+
+    @staticmethod
+    def best(iou: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(G, N) IoU -> (best IoU (N,), index of that ground-truth box (N,) int64); G == 0 gives IoU 0, index -1."""
+        if not isinstance(iou, torch.Tensor) or iou.ndim != 2:
+            raise ValueError(f"iou must be a (G, N) tensor, got {getattr(iou, 'shape', type(iou).__name__)}")
+        if iou.shape[0] == 0:
+            return iou.new_zeros(iou.shape[1]), torch.full((iou.shape[1],), -1, dtype=torch.long, device=iou.device)
+        return iou.max(dim=0)
 
     def label(self, best_iou: torch.Tensor) -> torch.Tensor:
         """(N,) best IoUs -> (N,) int8 labels of their intervals."""

@@ -183,9 +183,8 @@ def sample_proposals(
     gt_boxes = gt_boxes.to(proposals)
     gt_labels = gt_labels.to(device=proposals.device, dtype=torch.long)
     candidates = torch.cat([proposals, gt_boxes]) if add_gt else proposals
-    iou = box_iou(gt_boxes, candidates)
-    best_gt, labels = Matcher([lo, hi, fg_threshold], [IGNORE, NEGATIVE, IGNORE, POSITIVE])(iou)
-    best_iou = iou.max(dim=0).values if gt_boxes.shape[0] > 0 else candidates.new_zeros(candidates.shape[0])
+    best_iou, best_gt = Matcher.best(box_iou(gt_boxes, candidates))
+    labels = Matcher([lo, hi, fg_threshold], [IGNORE, NEGATIVE, IGNORE, POSITIVE]).label(best_iou)
     fg = torch.nonzero(labels == POSITIVE).flatten()
     bg = torch.nonzero(labels == NEGATIVE).flatten()
 

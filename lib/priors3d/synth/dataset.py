@@ -70,7 +70,7 @@ import numpy as np
 
 from ..classes import CLASSES
 from ..data.datasets import DATASET_FILE, SPLITS, scan_name
-from ..data.scan import is_valid_scan, load_scan, save_scan, sidecar_path
+from ..data.scan import SCAN_FORMAT, is_valid_scan, load_scan, save_scan, sidecar_path
 from ..io import read_json, write_json
 from .build import PRESETS
 
@@ -89,6 +89,8 @@ THING_NAMES = [c.name for c in CLASSES if c.is_thing]
 #: Room layouts tried per scan before giving up (see :func:`room_seed`).
 MAX_ROOM_ATTEMPTS = 16
 
+#: The ``format`` of the ``dataset.json`` this generator writes.
+DATASET_FORMAT = "priors3d.dataset"
 #: How the generator names a scan's two files inside its split folder.
 _SCAN_FILE = re.compile(rf"(?P<split>{'|'.join(SPLITS)})_\d{{4,}}\.(?:npz|json)")
 #: Files of an out_dir that are not ours, named in a ForeignFolderError.
@@ -225,7 +227,7 @@ def _our_dataset_record(path: Path):
         record = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
         return None
-    return record if isinstance(record, dict) and record.get("format") == "priors3d.dataset" else None
+    return record if isinstance(record, dict) and record.get("format") == DATASET_FORMAT else None
 
 
 def _is_our_scan_file(path: Path) -> bool:
@@ -238,7 +240,7 @@ def _is_our_scan_file(path: Path) -> bool:
                 info = json.loads(npz["header"].tobytes().decode("utf-8"))
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, UnicodeDecodeError):
         return False
-    return isinstance(info, dict) and info.get("format") == "priors3d.scan"
+    return isinstance(info, dict) and info.get("format") == SCAN_FORMAT
 
 
 def _foreign_entries(out_dir: Path) -> list:
@@ -443,7 +445,7 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
         "build_seconds_per_scan": round(float(np.mean(build_seconds)), 3) if build_seconds else None,
     }
     record = {
-        "format": "priors3d.dataset", "generator": "priors3d.synth.dataset", "preset": preset,
+        "format": DATASET_FORMAT, "generator": "priors3d.synth.dataset", "preset": preset,
         "config": config_dict, "seed": int(seed), "counts": counts,
         "scans": {s: [j["name"] for j in jobs if j["split"] == s] for s in SPLITS},
         "summary": summary if record_run else {k: v for k, v in summary.items() if k != "run"},

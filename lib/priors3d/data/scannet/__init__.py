@@ -12,59 +12,11 @@
 ``docs/scannet.md`` says how to point the loader at a ScanNet download.
 """
 
-from .annotations import (
-    NYU40_TO_CLASS,
-    RAW_CATEGORY_TO_CLASS,
-    AggregatedObject,
-    instance_labels,
-    read_aggregation,
-    read_axis_alignment,
-    read_label_map,
-    read_mesh,
-    read_scene_info,
-    read_segments,
-    scannet_class_id,
-)
+# The package's names are its modules' own public names (each module's ``__all__``), listed once there.
+from . import annotations, scene, sens
+from .annotations import *  # noqa: F401,F403
 from .errors import ScanNetFormatError
-from .scene import LABEL_MAP_NAME, ScanNetScene, scan_from_scannet, scannet_scene_files
-from .sens import (
-    COLOR_COMPRESSION,
-    DEPTH_COMPRESSION,
-    SENS_VERSION,
-    SensData,
-    SensFrame,
-    SensHeader,
-    iter_sens_frames,
-    read_sens,
-    read_sens_header,
-    write_sens,
-)
+from .scene import *  # noqa: F401,F403
+from .sens import *  # noqa: F401,F403
 
-__all__ = [
-    "ScanNetFormatError",
-    "SENS_VERSION",
-    "COLOR_COMPRESSION",
-    "DEPTH_COMPRESSION",
-    "SensHeader",
-    "SensFrame",
-    "SensData",
-    "read_sens_header",
-    "iter_sens_frames",
-    "read_sens",
-    "write_sens",
-    "read_mesh",
-    "read_segments",
-    "AggregatedObject",
-    "read_aggregation",
-    "read_label_map",
-    "read_scene_info",
-    "read_axis_alignment",
-    "NYU40_TO_CLASS",
-    "RAW_CATEGORY_TO_CLASS",
-    "scannet_class_id",
-    "instance_labels",
-    "LABEL_MAP_NAME",
-    "ScanNetScene",
-    "scannet_scene_files",
-    "scan_from_scannet",
-]
+__all__ = ["ScanNetFormatError", *sens.__all__, *annotations.__all__, *scene.__all__]
