@@ -10,6 +10,8 @@ Commands:
     train enet      pre-train the 2D colour encoder on a dataset's frames, report its val mIoU (resumable)
     train sis       train 3D-SIS variants (geo, geo+1view, geo+3views, geo+5views) in stages (resumable)
     eval sis        evaluate trained 3D-SIS variants on whole test scans: AP tables, benchmark files
+    train revealnet train RevealNet variants (revealnet, no-color, no-proxy, no-compl) jointly (resumable)
+    eval revealnet  evaluate trained RevealNet variants on whole test scans: completion, detection, segmentation AP
     eval-instances  instance AP of a ScanNet-benchmark-format prediction folder against a GT folder
 """
 
@@ -201,28 +203,40 @@ def _stage_steps(text: str, stages) -> tuple:
     return steps
 
 
-def _train_sis(args) -> int:
-    from .models.sis import STAGES
-    from .train.sis import RECIPES, VARIANTS, train_sis
-
-    variants = list(VARIANTS) if args.variant == "all" else [args.variant]
+def _train_variants(args, label: str, stages, recipes: dict, variants: dict, train, stage_times: bool) -> int:
+    """``train sis`` / ``train revealnet``: each of ``--variant`` (or all) with ``--preset``'s recipe."""
+    names = list(variants) if args.variant == "all" else [args.variant]
     enet = Path(args.enet) if args.enet else Path(args.out) / "enet.pt"
     try:
-        if args.preset not in RECIPES:
-            raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
-        recipe = RECIPES[args.preset]
+        if args.preset not in recipes:
+            raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(recipes)}")
+        recipe = recipes[args.preset]
         if args.steps is not None:
-            recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, STAGES))
-        for variant in variants:
-            s = train_sis(_data_dir(args), args.out, variant=variant, recipe=recipe, enet_path=enet,
-                          seed=args.seed, resume=args.resume, overwrite=args.force, progress=not args.no_progress)
-            print(f"3D-SIS {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
-                  f"{s['train_seconds']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items())}) "
-                  f"-> {s['checkpoint']}")
+            recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, stages))
+        for variant in names:
+            s = train(_data_dir(args), args.out, variant=variant, recipe=recipe, enet_path=enet, seed=args.seed,
+                      resume=args.resume, overwrite=args.force, progress=not args.no_progress)
+            stages_text = f" ({', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items())})" if stage_times else ""
+            print(f"{label} {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
+                  f"{s['train_seconds']:.0f} s{stages_text} -> {s['checkpoint']}")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+def _train_sis(args) -> int:
+    from .models.sis import STAGES
+    from .train.sis import RECIPES, VARIANTS, train_sis
+
+    return _train_variants(args, "3D-SIS", STAGES, RECIPES, VARIANTS, train_sis, stage_times=True)
+
+
+def _train_revealnet(args) -> int:
+    from .models.revealnet import STAGES
+    from .train.revealnet import RECIPES, VARIANTS, train_revealnet
+
+    return _train_variants(args, "RevealNet", STAGES, RECIPES, VARIANTS, train_revealnet, stage_times=False)
 
 
 def _eval_sis(args) -> int:
@@ -241,6 +255,25 @@ def _eval_sis(args) -> int:
             print(r["mask"].format(title=f"3D-SIS {variant}: instance segmentation AP (mask IoU)"))
         print(f"forward pass: {r['seconds_per_scan']:.2f} s per whole scan\n")
     print(f"tables: {Path(args.out) / 'sis_tables.md'}")
+    return 0
+
+
+def _eval_revealnet(args) -> int:
+    from .train.revealnet import VARIANTS, evaluate_revealnet_variants
+
+    variants = list(VARIANTS) if args.variant == "all" else [args.variant]
+    try:
+        results = evaluate_revealnet_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
+                                              progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for variant, r in results.items():
+        if r["completion"] is not None:
+            print(r["completion"].format(title=f"RevealNet {variant}: semantic instance completion AP, {args.split} scans"))
+        print(r["box"].format(title=f"RevealNet {variant}: detection AP (amodal boxes)"))
+        print(f"forward pass: {r['seconds_per_scan']:.2f} s per whole scan\n")
+    print(f"tables: {Path(args.out) / 'revealnet_tables.md'}")
     return 0
 
 
@@ -274,6 +307,31 @@ def _eval_instances(args) -> int:
     if args.json:
         write_json(args.json, {**table.to_dict(), "pred": str(args.pred), "gt": str(args.gt), "classes": args.classes})
     return 0
+
+
+def _detector_training_arguments(parser, model: str, variants: str, default_variant: str, steps_help: str) -> None:
+    parser.add_argument("--preset", default="compact", help="training recipe: compact (full budget) or quick")
+    parser.add_argument("--data-dir", default=None, help="dataset folder (default: $PRIORS3D_DATA_DIR or "
+                                                         "~/.cache/priors3d/datasets/compact-seed0)")
+    parser.add_argument("--out", default="results/models", help=f"folder for {model}_<variant>.pt (and enet.pt)")
+    parser.add_argument("--variant", default=default_variant, help=variants)
+    parser.add_argument("--enet", default=None, help="trained 2D encoder (default: --out/enet.pt)")
+    parser.add_argument("--steps", default=None, help=steps_help)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help=f"continue from --out/{model}_<variant>.pt if it exists")
+    parser.add_argument("--force", action="store_true", help=f"replace an existing --out/{model}_<variant>.pt "
+                                                             "(a fresh run)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _detector_eval_arguments(parser, model: str, out: str, writes: str) -> None:
+    parser.add_argument("--preset", default="compact", help="which default dataset folder: compact or quick")
+    parser.add_argument("--data-dir", default=None, help=f"dataset folder (default as for train {model})")
+    parser.add_argument("--models", default="results/models", help=f"folder with {model}_<variant>.pt and enet.pt")
+    parser.add_argument("--out", default=out, help=f"folder for {writes}")
+    parser.add_argument("--variant", default="all")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
+    parser.add_argument("--no-progress", action="store_true")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -350,32 +408,24 @@ def build_parser() -> argparse.ArgumentParser:
     enet.set_defaults(run=_train_enet)
 
     sis = train_sub.add_parser("sis", help="train 3D-SIS (Section 3.6: RPN, then classifier, then masks)")
-    sis.add_argument("--preset", default="compact", help="training recipe: compact (full budget) or quick")
-    sis.add_argument("--data-dir", default=None,
-                     help="dataset folder (default: $PRIORS3D_DATA_DIR or ~/.cache/priors3d/datasets/compact-seed0)")
-    sis.add_argument("--out", default="results/models", help="folder for sis_<variant>.pt (and enet.pt)")
-    sis.add_argument("--variant", default="all", help="geo, geo+1view, geo+3views, geo+5views or all")
-    sis.add_argument("--enet", default=None, help="trained 2D encoder (default: --out/enet.pt)")
-    sis.add_argument("--steps", default=None,
-                     help="steps per stage as RPN,CLASSIFIER,MASK, one per stage (default: the preset's, see "
-                          "priors3d.train.sis.RECIPES; the preset's last lr_decay_steps steps run at lr / 10)")
-    sis.add_argument("--seed", type=int, default=0)
-    sis.add_argument("--resume", action="store_true", help="continue from --out/sis_<variant>.pt if it exists")
-    sis.add_argument("--force", action="store_true", help="replace an existing --out/sis_<variant>.pt (a fresh run)")
-    sis.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _detector_training_arguments(sis, "sis", "geo, geo+1view, geo+3views, geo+5views or all", "all",
+                                 "steps per stage as RPN,CLASSIFIER,MASK, one per stage (default: the preset's, see "
+                                 "priors3d.train.sis.RECIPES; the preset's last lr_decay_steps steps run at lr / 10)")
     sis.set_defaults(run=_train_sis)
+    reveal = train_sub.add_parser("revealnet", help="train RevealNet (Section 4.5: jointly, end to end)")
+    _detector_training_arguments(reveal, "revealnet", "revealnet, no-color, no-proxy, no-compl or all", "revealnet",
+                                 "steps of the one joint stage (default: the preset's, see "
+                                 "priors3d.train.revealnet.RECIPES)")
+    reveal.set_defaults(run=_train_revealnet)
 
     evaluate = sub.add_parser("eval", help="evaluate a trained model")
     eval_sub = evaluate.add_subparsers(dest="model", required=True)
     esis = eval_sub.add_parser("sis", help="3D-SIS AP tables on whole scans (Tables 3.3 / 3.5 in miniature)")
-    esis.add_argument("--preset", default="compact", help="which default dataset folder: compact or quick")
-    esis.add_argument("--data-dir", default=None, help="dataset folder (default as for train sis)")
-    esis.add_argument("--models", default="results/models", help="folder with sis_<variant>.pt and enet.pt")
-    esis.add_argument("--out", default="results/sis", help="folder for the tables, metrics and benchmark files")
-    esis.add_argument("--variant", default="all")
-    esis.add_argument("--split", default="test", choices=("train", "val", "test"))
-    esis.add_argument("--no-progress", action="store_true")
+    _detector_eval_arguments(esis, "sis", "results/sis", "the tables, metrics and benchmark files")
     esis.set_defaults(run=_eval_sis)
+    erev = eval_sub.add_parser("revealnet", help="RevealNet AP tables on whole scans (Tables 4.1 / 4.3 in miniature)")
+    _detector_eval_arguments(erev, "revealnet", "results/revealnet", "the tables and metrics")
+    erev.set_defaults(run=_eval_revealnet)
 
     ev = sub.add_parser("eval-instances", help="instance AP@0.25/0.5 of benchmark-format prediction files")
     ev.add_argument("--pred", type=Path, required=True, help="folder with <scene>.txt prediction files")

@@ -302,10 +302,12 @@ class ChunkDataset(torch.utils.data.Dataset):
         samples_per_scan: items per scan and epoch.
         seed: base seed.
         boxes: the ground-truth box kind, as :func:`detection_sample`.
+        complete_masks: also give each item its objects' complete masks (``DetectionSample.complete``).
     """
 
     def __init__(self, scans: Sequence[Scan], size_m=CHUNK_SIZE_M, num_views: int = MAX_CHUNK_FRAMES,
-                 samples_per_scan: int = 1, seed: int = 0, pad: bool = False, boxes: str = "observed"):
+                 samples_per_scan: int = 1, seed: int = 0, pad: bool = False, boxes: str = "observed",
+                 complete_masks: bool = False):
         if len(scans) == 0:
             raise ValueError("scans is empty; expected at least one Scan")
         if samples_per_scan < 1:
@@ -314,6 +316,7 @@ class ChunkDataset(torch.utils.data.Dataset):
             raise ValueError(f"boxes={boxes!r} is not a box kind; expected one of {BOX_KINDS}")
         self.scans = list(scans)
         self.boxes = boxes
+        self.complete_masks = bool(complete_masks)
         self.size_m = size_m
         self.num_views = int(num_views)
         self.samples_per_scan = int(samples_per_scan)
@@ -338,5 +341,5 @@ class ChunkDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, index])
         scan = self.scans[index % len(self.scans)]
         chunk = random_chunk(scan, self.size_m, rng=rng, max_frames=self.num_views)
-        sample = detection_sample(chunk, boxes=self.boxes)
+        sample = detection_sample(chunk, boxes=self.boxes, complete_masks=self.complete_masks)
         return sample if self.shape is None else sample.padded(self.shape)

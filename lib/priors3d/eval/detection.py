@@ -25,7 +25,7 @@ from ..data.scan import Scan
 from .instances import Instances, evaluate_instances
 
 __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
-           "variant_table"]
+           "evaluate_completion", "variant_table"]
 
 DOMAINS = ("surface", "grid")
 _CLASS_IDS = [semantic_id(i) for i in range(len(THING_NAMES))]
@@ -111,12 +111,57 @@ def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxe
             "scans": timings, "instances": [(s.name, p, g) for s, p, g in zip(scans, preds, gts)]}
 
 
+def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc: str = "evaluate") -> dict:
+    """Semantic instance completion, amodal detection and instance segmentation AP of ``model`` on whole scans
+    (Tables 4.1-4.4), from one forward pass per scan.
+
+    - ``"completion"``: mask AP of the predicted masks against the objects' complete geometry over the
+      whole grid (the ``"grid"`` domain; Tables 4.1 / 4.2);
+    - ``"box"``: box AP against the amodal boxes (Tables 4.3 / 4.4, detection);
+    - ``"segmentation"``: mask AP over the labelled observed surface against the observed instances, so a
+      predicted complete mask counts by its intersection with the scan's surface (Section 4.6; Tables
+      4.3 / 4.4, instance segmentation).
+
+    Args:
+        model: anything with ``predict(sample, with_masks=True)`` returning boxes, labels, scores and masks
+            (None for a detector without masks), e.g. :class:`~priors3d.models.revealnet.RevealNet` or
+            :class:`~priors3d.models.sis.SIS3D` (whose masks are the observed part only).
+        scans: the scans, each whole with all its frames.
+    Returns:
+        ``{"completion": APTable | None, "box": APTable, "segmentation": APTable | None,
+        "seconds_per_scan": float, "scans": [...], "instances": [(name, predicted, complete GT), ...]}``.
+    """
+    complete_preds, complete_gts, surface_preds, surface_gts, voids, timings = [], [], [], [], [], []
+    for scan in tqdm(scans, desc=desc, disable=not progress):
+        amodal = detection_sample(scan, boxes="amodal", complete_masks=True)
+        start = time.perf_counter()
+        det = model.predict(amodal, with_masks=True)
+        timings.append({"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
+                        "seconds": round(time.perf_counter() - start, 3)})
+        complete_gts.append(scan_instances(amodal, "grid")[0])
+        complete_preds.append(predicted_instances(amodal, det, "grid"))
+        observed = detection_sample(scan, num_views=0)
+        gt, void = scan_instances(observed, "surface")
+        surface_gts.append(gt)
+        voids.append(void)
+        surface_preds.append(predicted_instances(observed, det, "surface"))
+    has_masks = getattr(det, "masks", None) is not None if scans else False
+    box = evaluate_instances(complete_preds, complete_gts, _CLASS_IDS, kind="box")
+    completion = evaluate_instances(complete_preds, complete_gts, _CLASS_IDS, kind="mask") if has_masks else None
+    segmentation = (evaluate_instances(surface_preds, surface_gts, _CLASS_IDS, kind="mask", void=voids)
+                    if has_masks else None)
+    return {"completion": completion, "box": box, "segmentation": segmentation,
+            "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])), "scans": timings,
+            "instances": [(s.name, p, g) for s, p, g in zip(scans, complete_preds, complete_gts)]}
+
+
 def variant_table(results: dict, kind: str, threshold: float) -> str:
     """Markdown table in the form of Tables 3.3 / 3.5: one row per variant, AP (%) per class and the mean.
 
     Args:
         results: variant -> the dict of :func:`evaluate_detector`.
-        kind: "mask" (instance segmentation, Table 3.3) or "box" (detection, Table 3.5).
+        kind: a table of each result: "mask" (instance segmentation, Table 3.3) or "box" (detection, Table
+            3.5) of :func:`evaluate_detector`; "completion", "box" or "segmentation" of :func:`evaluate_completion`.
         threshold: 0.25 or 0.5.
     """
     rows = []

@@ -25,24 +25,20 @@ deltas, test-time NMS, mask loss weight, observed-surface boxes) are recorded, w
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..classes import NUM_THINGS
 from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample
-from ..geometry.boxes import BoxCoder, box_iou
+from ..geometry.boxes import box_iou
 from ..nn.anchors import kmeans_anchor_sizes, split_anchor_sizes
-from ..nn.backprojection import backproject_features
 from ..nn.blocks import Bottleneck3d, conv_relu
+from ..nn.detector import ColorDetector, DetectorConfig
 from ..nn.mask import MaskBackbone, box_mask_logits, mask_targets
 from ..nn.matching import IGNORE, POSITIVE, Matcher
-from ..nn.roi import RoIHead
-from ..nn.rpn import RegionProposalNetwork
 
 __all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "STAGES"]
 
@@ -51,65 +47,24 @@ STAGES = ("rpn", "classifier", "mask")
 
 
 @dataclass
-class SISConfig:
-    """Every knob of the 3D-SIS model; saved in checkpoints, which refuse another configuration.
-
-    Anchor sizes are in voxels (x, y, z), small (< 1 m^3) and large sets (Section 3.5.2).
+class SISConfig(DetectorConfig):
+    """Every knob of the 3D-SIS model: the shared detection settings of
+    :class:`~priors3d.nn.detector.DetectorConfig` and the backbone and mask settings; saved in checkpoints,
+    which refuse another configuration. Small anchors have a volume below 1 m^3 (Section 3.5.2).
     """
 
-    anchors_small: list = field(default_factory=list)
-    anchors_large: list = field(default_factory=list)
-    num_classes: int = NUM_THINGS
-    voxel_size: float = 0.08
-    use_color: bool = True
-    color_channels: int = 0
     geometry_widths: tuple = (16, 32)
     color_width: int = 16
     combine_width: int = 32
-    rpn_hidden: int = 32
-    classifier_hidden: tuple = (128, 128, 64)
     mask_branch_width: int = 8
     mask_width: int = 16
     stride: int = 2
     batch_norm: bool = True
-    # anchor association and sampling (Sections 3.5.3, 3.6)
-    rpn_positive: float = 0.35
-    rpn_negative: float = 0.15
-    rpn_batch: int = 512
-    rpn_balance_boxes: bool = True
-    rpn_nms_train: float = 0.7
-    rpn_nms_test: float = 0.7
-    rpn_post_nms_train: int = 128
-    rpn_post_nms_test: int = 300
-    # classifier proposals (Section 3.6: 16 per scan; 64 here) and its detections
-    cls_batch: int = 64
-    cls_fg_threshold: float = 0.5
-    cls_bg_threshold: tuple = (0.0, 0.5)
-    classifier_delta_weights: tuple = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
-    detection_nms: float = 0.3
     # masks (Section 3.5.4)
     mask_batch: int = 16
     mask_iou: float = 0.5
     mask_threshold: float = 0.5
     mask_pos_weight: float = 3.0
-    score_threshold: float = 0.05
-    depth_tolerance: float | None = None
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "SISConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown SISConfig keys {sorted(unknown)}; expected a subset of {sorted(names)}")
-        kw = dict(d)
-        for key in ("geometry_widths", "classifier_hidden", "cls_bg_threshold", "classifier_delta_weights"):
-            if key in kw:
-                kw[key] = tuple(kw[key])
-        return cls(**kw)
 
 
 class SISBackbone(nn.Module):
@@ -122,27 +77,27 @@ class SISBackbone(nn.Module):
     def __init__(self, config: SISConfig):
         super().__init__()
         g1, g2 = config.geometry_widths
-        s, bn = config.stride, config.batch_norm
+        s, bn = config.stride, "batch" if config.batch_norm else None
         self.geometry = nn.Sequential(
-            conv_relu(GEOMETRY_CHANNELS, g1, s, stride=s, batch_norm=bn),  # geo_1
-            Bottleneck3d(g1, batch_norm=bn), Bottleneck3d(g1, batch_norm=bn),  # geo_2 .. geo_7
-            conv_relu(g1, g2, 3, batch_norm=bn),  # geo_8 (stride 1 here)
-            Bottleneck3d(g2, batch_norm=bn), Bottleneck3d(g2, batch_norm=bn),  # geo_9 .. geo_14
+            conv_relu(GEOMETRY_CHANNELS, g1, s, stride=s, norm=bn),  # geo_1
+            Bottleneck3d(g1, norm=bn), Bottleneck3d(g1, norm=bn),  # geo_2 .. geo_7
+            conv_relu(g1, g2, 3, norm=bn),  # geo_8 (stride 1 here)
+            Bottleneck3d(g2, norm=bn), Bottleneck3d(g2, norm=bn),  # geo_9 .. geo_14
         )
         c = config.color_width
         self.color = None
         joined = g2
         if config.use_color:
             self.color = nn.Sequential(
-                conv_relu(config.color_channels, c, s, stride=s, batch_norm=bn),  # color_1
-                Bottleneck3d(c, batch_norm=bn), nn.MaxPool3d(3, 1, 1),  # color_2 .. color_5
-                conv_relu(c, c, 3, batch_norm=bn),  # color_6 (stride 1 here)
-                Bottleneck3d(c, batch_norm=bn), nn.MaxPool3d(3, 1, 1),  # color_7 .. color_10
+                conv_relu(config.color_channels, c, s, stride=s, norm=bn),  # color_1
+                Bottleneck3d(c, norm=bn), nn.MaxPool3d(3, 1, 1),  # color_2 .. color_5
+                conv_relu(c, c, 3, norm=bn),  # color_6 (stride 1 here)
+                Bottleneck3d(c, norm=bn), nn.MaxPool3d(3, 1, 1),  # color_7 .. color_10
             )
             joined += c
         w = config.combine_width
-        self.level1 = nn.Sequential(conv_relu(joined, w, 3, batch_norm=bn), Bottleneck3d(w, batch_norm=bn))  # combine_1..4
-        self.level2 = nn.Sequential(Bottleneck3d(w, batch_norm=bn), nn.MaxPool3d(3, 1, 1))  # combine_5 .. combine_8
+        self.level1 = nn.Sequential(conv_relu(joined, w, 3, norm=bn), Bottleneck3d(w, norm=bn))  # combine_1..4
+        self.level2 = nn.Sequential(Bottleneck3d(w, norm=bn), nn.MaxPool3d(3, 1, 1))  # combine_5 .. combine_8
 
     def forward(self, geometry, color=None):
         x = self.geometry(geometry)
@@ -169,7 +124,7 @@ class Detections:
     masks: torch.Tensor | None = None
 
 
-class SIS3D(nn.Module):
+class SIS3D(ColorDetector):
     """The 3D-SIS network: colour back-projection, detection backbone, 3D-RPN, RoI classifier, masks.
 
     Args:
@@ -179,58 +134,15 @@ class SIS3D(nn.Module):
     """
 
     def __init__(self, config: SISConfig, color_encoder: nn.Module | None = None):
-        super().__init__()
-        if not config.anchors_small or not config.anchors_large:
-            raise ValueError("config.anchors_small and config.anchors_large must both be non-empty (voxels)")
-        if config.use_color and color_encoder is None:
-            raise ValueError("config.use_color is True: pass the trained 2D color_encoder")
-        self.config = config
-        self.color_encoder = color_encoder if config.use_color else None
-        if self.color_encoder is not None:
-            for p in self.color_encoder.parameters():
-                p.requires_grad_(False)
+        super().__init__(config, color_encoder)
         self.backbone = SISBackbone(config)
         w = config.combine_width
-        anchors = [torch.tensor(config.anchors_small, dtype=torch.float32),
-                   torch.tensor(config.anchors_large, dtype=torch.float32)]
-        self.rpn = RegionProposalNetwork(
-            [w, w], anchors, stride=config.stride, hidden_channels=config.rpn_hidden,
-            positive_threshold=config.rpn_positive, negative_threshold=config.rpn_negative,
-            batch_size_per_scan=config.rpn_batch, balance_boxes=config.rpn_balance_boxes,
-            nms_train=config.rpn_nms_train, nms_test=config.rpn_nms_test,
-            post_nms_train=config.rpn_post_nms_train, post_nms_test=config.rpn_post_nms_test)
+        self.rpn = self._build_rpn([w, w], config.stride)
         # Every RoI pools from the last feature map, as Table 3.8's cls_1 reads the end of the backbone.
-        self.roi_head = RoIHead(
-            w, config.num_classes, spatial_scales=[1.0 / config.stride] * 2, level_to_map=(1, 1), pooled_size=4,
-            hidden=tuple(config.classifier_hidden), box_coder=BoxCoder(config.classifier_delta_weights),
-            batch_size=config.cls_batch, fg_threshold=config.cls_fg_threshold,
-            bg_threshold=tuple(config.cls_bg_threshold), score_threshold=config.score_threshold,
-            nms=config.detection_nms, level_of_boxes=self.rpn.anchor_generator.assign_level)
+        self.roi_head = self._build_roi_head(w, config.stride, (1, 1), self.rpn)
         self.mask_matcher = Matcher([config.mask_iou], [IGNORE, POSITIVE])
         self.mask_backbone = MaskBackbone(GEOMETRY_CHANNELS, config.color_channels if config.use_color else 0,
                                           config.num_classes, config.mask_branch_width, config.mask_width)
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if self.color_encoder is not None:
-            self.color_encoder.eval()
-        return self
-
-    # --- colour ---------------------------------------------------------------------------------------
-    def color_volume(self, sample: DetectionSample) -> torch.Tensor | None:
-        """(C, X, Y, Z) back-projected 2D features of the sample's frames, or None for geometry only."""
-        if self.color_encoder is None:
-            return None
-        X, Y, Z = sample.geometry.shape[1:]
-        device = sample.geometry.device
-        if sample.num_views == 0:
-            return torch.zeros((self.config.color_channels, X, Y, Z), device=device)
-        with torch.no_grad():
-            images = self.color_encoder.normalize(sample.color)
-            features = self.color_encoder.features(images)
-            volume = backproject_features(features, sample.depth, sample.poses, sample.intrinsics, sample.grid,
-                                          depth_tolerance=self.config.depth_tolerance)
-        return volume.float()
 
     # --- training -------------------------------------------------------------------------------------
     def losses(self, samples, stage: str, generator: torch.Generator | None = None) -> dict:
@@ -253,7 +165,6 @@ class SIS3D(nn.Module):
         shapes = {tuple(s.geometry.shape[1:]) for s in samples}
         if len(shapes) != 1:
             raise ValueError(f"samples must share one volume shape to be batched, got {sorted(shapes)}")
-        cfg = self.config
         shape = shapes.pop()
         geometry = torch.stack([s.geometry for s in samples])
         colors = [self.color_volume(s) for s in samples]

@@ -42,7 +42,8 @@ from ..geometry.camera import check_intrinsics, check_pose, invert_pose
 from ..geometry.grid import VoxelGrid
 from ..geometry.projection import check_depth_tolerance, voxel_pixels
 
-__all__ = ["BackProjection", "backproject_features", "backproject_features_reference"]
+__all__ = ["BackProjection", "backproject_features", "backproject_features_reference", "freeze_encoder",
+           "sample_color_volume"]
 
 
 def _check_features(features) -> torch.Tensor:
@@ -154,6 +155,34 @@ class BackProjection(nn.Module):
 
     def extra_repr(self) -> str:
         return f"depth_tolerance={self.depth_tolerance}, views_per_batch={self.views_per_batch}"
+
+
+def freeze_encoder(encoder: nn.Module) -> nn.Module:
+    """The 2D encoder with every parameter frozen (no gradient; Section 3.5.1: it is pre-trained and fixed),
+    in eval mode. A model holding it must put it back into eval mode in its own ``train()``."""
+    for p in encoder.parameters():
+        p.requires_grad_(False)
+    return encoder.eval()
+
+
+def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_tolerance: float | None = None) -> torch.Tensor:
+    """(C, X, Y, Z) float32 back-projected features of a detection sample's frames (all zeros without frames).
+
+    Args:
+        encoder: the frozen 2D encoder (``normalize(images)`` and ``features(images)``, e.g.
+            :class:`~priors3d.nn.enet.ENetEncoder`); run without gradient.
+        sample: a :class:`~priors3d.data.datasets.DetectionSample` (its colour, depth, poses, intrinsics, grid).
+        channels: C, the encoder's feature channels. depth_tolerance: as :func:`backproject_features`.
+    """
+    X, Y, Z = sample.geometry.shape[1:]
+    device = sample.geometry.device
+    if sample.num_views == 0:
+        return torch.zeros((channels, X, Y, Z), device=device)
+    with torch.no_grad():
+        features = encoder.features(encoder.normalize(sample.color))
+        volume = backproject_features(features, sample.depth, sample.poses, sample.intrinsics, sample.grid,
+                                      depth_tolerance=depth_tolerance)
+    return volume.float()
 
 
 def backproject_features_reference(features, depth, poses, K, grid: VoxelGrid, depth_tolerance: float | None = None,

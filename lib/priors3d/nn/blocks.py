@@ -2,15 +2,31 @@
 
 The 3D-SIS layers have no normalisation (Table 3.8 lists only convolutions; the public code has no
 BatchNorm in its 3D nets). Its detector trains for some 200k steps; ours gets about a thousand, and
-from-scratch 3D nets without normalisation learn box regression too slowly for that (measured in
-:mod:`priors3d.models.sis`), so the blocks take ``batch_norm``: a BatchNorm after every convolution.
+from-scratch 3D nets without normalisation learn box regression too slowly for that (``docs/3d-sis.md``),
+so the blocks take ``norm``: ``"batch"`` puts a BatchNorm after every convolution. RevealNet's layers
+(Tables 4.9-4.11) use InstanceNorm (``"instance"``: statistics per scan and channel, learnable scale and
+shift), which does not depend on the batch.
 """
 
 from __future__ import annotations
 
 from torch import nn
 
-__all__ = ["conv3d", "conv_relu", "Bottleneck3d", "receptive_radius"]
+__all__ = ["NORMS", "norm3d", "conv3d", "conv_relu", "Bottleneck3d", "receptive_radius"]
+
+#: Normalisations of the blocks: none, BatchNorm3d, InstanceNorm3d (affine).
+NORMS = (None, "batch", "instance")
+
+
+def norm3d(norm: str | None, channels: int) -> list[nn.Module]:
+    """The normalisation layer of ``norm`` (one of :data:`NORMS`) for ``channels``, as a 0- or 1-item list."""
+    if norm not in NORMS:
+        raise ValueError(f"norm={norm!r} is not a normalisation; expected one of {NORMS}")
+    if norm == "batch":
+        return [nn.BatchNorm3d(channels)]
+    if norm == "instance":
+        return [nn.InstanceNorm3d(channels, affine=True)]
+    return []
 
 
 def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Conv3d:
@@ -19,30 +35,33 @@ def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1
     return nn.Conv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
 
 
-def _normed(conv: nn.Conv3d, batch_norm: bool) -> list[nn.Module]:
-    return [conv, nn.BatchNorm3d(conv.out_channels)] if batch_norm else [conv]
+def _normed(conv: nn.Module, norm: str | None) -> list[nn.Module]:
+    return [conv, *norm3d(norm, conv.out_channels)]
 
 
 def conv_relu(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1,
-              batch_norm: bool = False) -> nn.Sequential:
-    """:func:`conv3d`, an optional BatchNorm, and ReLU."""
-    return nn.Sequential(*_normed(conv3d(in_channels, out_channels, kernel, stride), batch_norm), nn.ReLU(inplace=True))
+              norm: str | None = None) -> nn.Sequential:
+    """:func:`conv3d`, an optional normalisation (:data:`NORMS`), and ReLU."""
+    return nn.Sequential(*_normed(conv3d(in_channels, out_channels, kernel, stride), norm), nn.ReLU(inplace=True))
 
 
 class Bottleneck3d(nn.Module):
-    """Residual bottleneck: 1x1x1 -> 3x3x3 -> 1x1x1 convolutions plus the identity (Table 3.8 geo_2-geo_4).
+    """Residual bottleneck: 1x1x1 to C/2 -> 3x3x3 -> 1x1x1 back to C, plus the identity (Table 3.8 geo_2-geo_4;
+    with ``norm="instance"`` RevealNet's ResBlock of Table 4.9).
 
-    forward: (B, C, X, Y, Z) -> (B, C, X, Y, Z); ``relu(x + f(x))``. With ``batch_norm`` every convolution
-    is followed by a BatchNorm (the last one before the sum).
+    forward: (B, C, X, Y, Z) -> (B, C, X, Y, Z); ``relu(x + f(x))``. With a ``norm`` every convolution is
+    followed by it (the last one before the sum). Table 4.9 lists the three convolutions, each normalised
+    and rectified, without writing the sum; we add the identity before the last ReLU, which is what makes it
+    residual.
     """
 
-    def __init__(self, channels: int, mid_channels: int | None = None, batch_norm: bool = False):
+    def __init__(self, channels: int, mid_channels: int | None = None, norm: str | None = None):
         super().__init__()
         mid = mid_channels or max(channels // 2, 1)
         self.body = nn.Sequential(
-            conv_relu(channels, mid, 1, batch_norm=batch_norm),
-            conv_relu(mid, mid, 3, batch_norm=batch_norm),
-            *_normed(conv3d(mid, channels, 1), batch_norm),
+            conv_relu(channels, mid, 1, norm=norm),
+            conv_relu(mid, mid, 3, norm=norm),
+            *_normed(conv3d(mid, channels, 1), norm),
         )
         self.relu = nn.ReLU(inplace=True)
 

@@ -1,4 +1,5 @@
-"""Per-voxel instance masks: the mask backbone, box-window crops and mask targets (Sections 3.5.2, 3.5.4).
+"""Per-voxel instance masks: 3D-SIS's mask backbone, RevealNet's completion head, box-window crops and mask
+targets (Sections 3.5.2, 3.5.4, 4.4.3).
 
 The 3D-SIS mask branch is a separate, fully convolutional backbone at the input resolution (Table 3.8
 mask_1..mask_6): geometry and back-projected colour features are each processed by two 3D convolutions,
@@ -29,9 +30,10 @@ import math
 import torch
 from torch import nn
 
-from .blocks import conv3d, receptive_radius
+from .blocks import conv3d, norm3d, receptive_radius
 
-__all__ = ["MaskBackbone", "box_window", "merge_windows", "box_mask_logits", "mask_targets"]
+__all__ = ["MaskBackbone", "CompletionHead", "box_window", "merge_windows", "box_logits", "box_mask_logits",
+           "mask_targets"]
 
 
 class MaskBackbone(nn.Module):
@@ -118,39 +120,83 @@ def merge_windows(windows) -> list[tuple[tuple, tuple, list[int]]]:
     return regions
 
 
-def box_mask_logits(backbone: MaskBackbone, geometry, color, boxes, classes) -> list[tuple[tuple, torch.Tensor]]:
-    """Mask logits of each box, in its window, from its class's channel (Section 3.5.4).
-
-    The backbone runs once per region of :func:`merge_windows` over the boxes' padded windows, or once on
-    the whole volume when the regions hold more voxels than it; either way the values inside each box are
-    those of a whole-volume pass.
+def box_logits(head: nn.Module, inputs, boxes, classes, context: int | None = None) -> list[tuple[tuple, torch.Tensor]]:
+    """Per-box logits of a fully convolutional stride-1 ``head``, each box's class channel in its window.
 
     Args:
-        backbone: a :class:`MaskBackbone`.
-        geometry: (G, X, Y, Z) one scan's geometry input; color: (C, X, Y, Z) or None.
+        head: a module ``head(*batched inputs) -> (1, K, x, y, z)`` with a ``radius`` (voxels of context
+            each output reads on each side), e.g. :class:`MaskBackbone` or :class:`CompletionHead`.
+        inputs: the head's inputs for one scan, each (C_i, X, Y, Z) or None (passed on as None).
         boxes: (R, 6) boxes in voxel units; classes: (R,) long channel (thing index) per box.
+        context: voxels of input around each box window that the head sees. None (default) is
+            ``head.radius``: the values inside each box are then exactly those of a whole-volume pass,
+            and boxes are joined into :func:`merge_windows` regions (or one whole-volume pass when that
+            is cheaper). A smaller value runs the head on each box's own window grown by ``context``
+            (0: the box's crop alone, zero-padded by the convolutions, as RevealNet crops F5 by each box,
+            Section 4.4.3); boxes are then never joined, so no box sees another's context.
     Returns:
-        R pairs ``(lo, logits)``: the window start (3 ints) and (dx, dy, dz) logits over
-        :func:`box_window` of the box (empty windows give an empty tensor).
+        R pairs ``(lo, logits)``: the window start (3 ints) and (dx, dy, dz) logits over :func:`box_window`
+        of the box (empty windows give an empty tensor).
     """
-    shape = tuple(int(n) for n in geometry.shape[1:])
-    pad = backbone.radius
-    if color is None or backbone.color is None:
-        color = None
+    reference = next(x for x in inputs if x is not None)
+    shape = tuple(int(n) for n in reference.shape[1:])
+    radius = int(head.radius)
+    pad = radius if context is None else int(context)
+    if not 0 <= pad <= radius:
+        raise ValueError(f"context={context!r} must be None or an integer in [0, {radius}] (the head's radius)")
     inner = [box_window(box, shape) for box in boxes]
-    out = [(lo, geometry.new_zeros((0, 0, 0))) for lo, _ in inner]
+    out = [(lo, reference.new_zeros((0, 0, 0))) for lo, _ in inner]
     visible = [r for r, (lo, hi) in enumerate(inner) if all(h > l for l, h in zip(lo, hi))]
-    regions = merge_windows([box_window(boxes[r], shape, pad) for r in visible])
-    if sum(_voxels(lo, hi) for lo, hi, _ in regions) >= math.prod(shape):
-        regions = [((0, 0, 0), shape, list(range(len(visible))))]  # one pass over the volume is cheaper
+    windows = [box_window(boxes[r], shape, pad) for r in visible]
+    if pad == radius:
+        regions = merge_windows(windows)
+        if sum(_voxels(lo, hi) for lo, hi, _ in regions) >= math.prod(shape):
+            regions = [((0, 0, 0), shape, list(range(len(visible))))]  # one pass over the volume is cheaper
+    else:
+        regions = [(lo, hi, [m]) for m, (lo, hi) in enumerate(windows)]
     for rlo, rhi, members in regions:
         window = (slice(None),) + tuple(slice(a, b) for a, b in zip(rlo, rhi))
-        logits = backbone(geometry[window][None], None if color is None else color[window][None])[0]
+        logits = head(*[None if x is None else x[window][None] for x in inputs])[0]
         for m in members:
             r = visible[m]
             lo, hi = inner[r]
             out[r] = (lo, logits[(int(classes[r]),) + tuple(slice(l - o, h - o) for l, h, o in zip(lo, hi, rlo))])
     return out
+
+
+def box_mask_logits(backbone: MaskBackbone, geometry, color, boxes, classes) -> list[tuple[tuple, torch.Tensor]]:
+    """3D-SIS's mask logits of each box (Section 3.5.4): :func:`box_logits` of the mask backbone on the scan's
+    geometry (G, X, Y, Z) and colour (C, X, Y, Z) or None, with the full context (whole-volume values)."""
+    return box_logits(backbone, (geometry, color if backbone.color is not None else None), boxes, classes)
+
+
+class CompletionHead(nn.Module):
+    """RevealNet's instance completion head (Section 4.4.3, Table 4.11 mask11..mask15).
+
+    Five 3D convolutions that keep the resolution, kernels 9, 7, 5, 3 (each with InstanceNorm and ReLU,
+    ``width`` channels; 64 in Table 4.11) and 1, the last giving one complete-occupancy logit per class.
+
+    forward: features (B, C, x, y, z) (a crop of F5) -> logits (B, K, x, y, z).
+    """
+
+    KERNELS = (9, 7, 5, 3)
+
+    def __init__(self, in_channels: int, num_classes: int, width: int = 16, norm: str | None = "instance"):
+        super().__init__()
+        layers, channels = [], int(in_channels)
+        for k in self.KERNELS:
+            layers += [conv3d(channels, width, k), *norm3d(norm, width), nn.ReLU(inplace=True)]
+            channels = width
+        layers.append(conv3d(channels, num_classes, 1))
+        self.layers = nn.Sequential(*layers)
+
+    @property
+    def radius(self) -> int:
+        """Voxels of context each output reads on each side: 4 + 3 + 2 + 1 = 10."""
+        return receptive_radius(self.layers)
+
+    def forward(self, features):
+        return self.layers(features)
 
 
 def mask_targets(boxes, gt_boxes, matched_gt, instance) -> list[torch.Tensor]:

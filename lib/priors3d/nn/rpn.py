@@ -18,6 +18,7 @@ from torch import nn
 from ..geometry.boxes import BoxCoder, box_iou, clip_boxes, nms_3d
 from ..validation import check_int
 from .anchors import AnchorGenerator
+from .blocks import norm3d
 from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, sample_labels
 
 __all__ = ["RPNHead", "Proposals", "RegionProposalNetwork"]
@@ -34,15 +35,18 @@ class RPNHead(nn.Module):
 
     Args:
         in_channels: C of the feature map. num_anchors: A anchors per cell. hidden_channels: width
-            of the 3x3x3 layer (256 in 3D-SIS).
+            of the 3x3x3 layer (256 in 3D-SIS and RevealNet).
+        norm: a normalisation of :data:`~priors3d.nn.blocks.NORMS` between the 3x3x3 layer and its ReLU
+            (None in 3D-SIS; RevealNet's Table 4.11 has InstanceNorm there, norm6 / norm8).
     """
 
-    def __init__(self, in_channels: int, num_anchors: int, hidden_channels: int):
+    def __init__(self, in_channels: int, num_anchors: int, hidden_channels: int, norm: str | None = None):
         super().__init__()
         for name, value in (("in_channels", in_channels), ("num_anchors", num_anchors), ("hidden_channels", hidden_channels)):
             check_int(name, value, 1)
         self.num_anchors = int(num_anchors)
         self.conv = nn.Conv3d(in_channels, hidden_channels, 3, padding=1)
+        self.norm = nn.Sequential(*norm3d(norm, hidden_channels))
         self.cls = nn.Conv3d(hidden_channels, 2 * num_anchors, 1)
         self.bbox = nn.Conv3d(hidden_channels, 6 * num_anchors, 1)
         for layer in (self.cls, self.bbox):
@@ -54,7 +58,7 @@ class RPNHead(nn.Module):
         :meth:`~priors3d.nn.anchors.AnchorGenerator.anchors` order (cell x, y, z, then anchor)."""
         if x.ndim != 5 or x.shape[1] != self.conv.in_channels:
             raise ValueError(f"x must have shape (B, {self.conv.in_channels}, x, y, z), got {tuple(x.shape)}")
-        h = F.relu(self.conv(x))
+        h = F.relu(self.norm(self.conv(x)))
         batch = x.shape[0]
         logits = self.cls(h).permute(0, 2, 3, 4, 1).reshape(batch, -1, 2)
         deltas = self.bbox(h).permute(0, 2, 3, 4, 1).reshape(batch, -1, 6)
@@ -101,6 +105,7 @@ class RegionProposalNetwork(nn.Module):
             0.3 are the dissertation's (Section 3.6); the reference's benchmark config uses 0.5 / 0.1.
         smooth_l1_beta: switch point of the Huber (smooth L1) box loss. 1/9 as in Faster R-CNN's RPN;
             the reference uses sigma = 2, i.e. beta = 0.25.
+        head_norm: the normalisation inside each :class:`RPNHead` (None; RevealNet: "instance").
         allow_border: True (our default) lets every anchor take part in the loss; False ignores
             anchors not fully inside the volume (min >= 0 and max <= dim), the reference behaviour.
             Our synthetic chunks are small, so requiring large anchors to lie fully inside would
@@ -133,6 +138,7 @@ class RegionProposalNetwork(nn.Module):
         nms_test: float = 0.3,
         smooth_l1_beta: float = 1.0 / 9.0,
         allow_border: bool = True,
+        head_norm: str | None = None,
     ):
         super().__init__()
         if len(in_channels) != len(anchor_sizes):
@@ -149,7 +155,7 @@ class RegionProposalNetwork(nn.Module):
             raise ValueError(f"smooth_l1_beta={smooth_l1_beta!r} must be >= 0")
         self.anchor_generator = AnchorGenerator(anchor_sizes, stride)
         self.heads = nn.ModuleList(
-            RPNHead(c, self.anchor_generator.num_anchors(level), hidden_channels) for level, c in enumerate(in_channels)
+            RPNHead(c, self.anchor_generator.num_anchors(level), hidden_channels, head_norm) for level, c in enumerate(in_channels)
         )
         if not 0.0 <= negative_threshold <= positive_threshold <= 1.0:
             raise ValueError(f"thresholds must satisfy 0 <= negative_threshold <= positive_threshold <= 1, got "

@@ -73,7 +73,7 @@ from .checkpoint import CheckpointError, load_checkpoint
 from .loop import Stage, WarmupCosine, check_checkpoint_free, run_training
 
 __all__ = ["DEFAULT_STEPS", "DEFAULT_LR", "CHECKPOINT_NAME", "METRICS_NAME", "load_frames", "class_weights",
-           "train_enet", "evaluate_enet", "load_enet"]
+           "train_enet", "evaluate_enet", "load_enet", "encoder_for"]
 
 #: Steps of the default run. On the compact preset at batch 16 this is about 1.5 epochs of the 6400
 #: training frames and, with loading and evaluation, fits the ~3 minute budget on a 2-core CPU.
@@ -296,6 +296,9 @@ def load_enet(path, device="cpu") -> ENetEncoder:
         :class:`CheckpointError` when the file is missing or damaged, is not an ENet checkpoint, or its
         weights do not fit the configuration it names.
     """
+    if not Path(path).exists():
+        raise CheckpointError(f"{Path(path).name}: no trained 2D encoder at {path}; train it with "
+                              f"`python -m priors3d train enet --data-dir DATA --out {Path(path).parent}`")
     state = load_checkpoint(path, map_location=device, kind=CHECKPOINT_KIND)
     config = state["config"]
     if not isinstance(config.get("model"), dict):
@@ -308,3 +311,18 @@ def load_enet(path, device="cpu") -> ENetEncoder:
                               f"for ENetEncoder ({exc})") from None
     load_checkpoint(path, model=model, map_location=device)
     return model.to(device).eval()
+
+
+def encoder_for(config, enet_path, device="cpu") -> ENetEncoder | None:
+    """The trained 2D encoder a detector's config needs: None when ``config.use_color`` is False, else
+    :func:`load_enet` of ``enet_path``, whose feature channels must equal ``config.color_channels``."""
+    if not config.use_color:
+        return None
+    if enet_path is None:
+        raise ValueError("this configuration uses colour: pass enet_path (train it with "
+                         "`python -m priors3d train enet`)")
+    encoder = load_enet(enet_path, device=device)
+    if encoder.feature_channels != config.color_channels:
+        raise ValueError(f"the encoder at {enet_path} gives {encoder.feature_channels} feature channels; "
+                         f"the configuration expects color_channels={config.color_channels}")
+    return encoder

@@ -35,10 +35,12 @@ import torch
 from tqdm.auto import tqdm
 
 from ..validation import check_int
+from ..io import write_json
 from .checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["Stage", "stages_from_steps", "stage_of", "ConstantThenDecay", "WarmupCosine", "Cosine", "TrainingResult",
-           "CheckpointExistsError", "check_checkpoint_free", "run_training"]
+           "CheckpointExistsError", "check_checkpoint_free", "dataset_item", "run_training",
+           "write_training_summary"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,17 @@ class Cosine:
 
     def to_dict(self) -> dict:
         return {"schedule": "cosine", "lr": self.lr, "total": self.total, "lr_min": self.lr_min}
+
+
+def dataset_item(dataset, position: int, seed: int):
+    """Item number ``position`` of an endless stream of epochs over a map-style ``dataset``, each epoch a
+    permutation seeded by ``(seed, epoch)``; calls ``dataset.set_epoch(epoch)`` first when it has one (as
+    :class:`~priors3d.data.datasets.ChunkDataset`, whose items are random chunks). Depends only on its
+    arguments, which is what lets a resumed run read the data an uninterrupted one would."""
+    epoch, index = divmod(int(position), len(dataset))
+    if hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(epoch)
+    return dataset[int(np.random.default_rng([seed, epoch]).permutation(len(dataset))[index])]
 
 
 class CheckpointExistsError(FileExistsError, ValueError):
@@ -228,3 +241,15 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
                      for s in stages}
     return TrainingResult(log=log, resumed_from=start, seconds=time.perf_counter() - clock,
                           stage_seconds=stage_seconds)
+
+
+def write_training_summary(run: TrainingResult, path, **fields) -> dict:
+    """A trainer's summary of ``run``: ``fields`` (e.g. variant, steps, checkpoint) plus ``resumed_from``,
+    ``train_seconds`` (this call), ``stage_seconds`` and ``final_losses`` (the last log row); written with the
+    whole step ``log`` (losses rounded to 5 decimals) to the JSON file ``path``, and returned without it."""
+    log = [{k: round(v, 5) if isinstance(v, float) and k != "seconds" else v for k, v in row.items()}
+           for row in run.log]
+    summary = {**fields, "resumed_from": run.resumed_from, "train_seconds": round(run.seconds, 1),
+               "stage_seconds": run.stage_seconds, "final_losses": log[-1] if log else {}}
+    write_json(path, {**summary, "log": log})
+    return summary

@@ -30,8 +30,9 @@ from ..io import atomic_write_text, write_json
 from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
 from ..validation import check_int
 from .checkpoint import load_checkpoint
-from .enet import load_enet
-from .loop import ConstantThenDecay, check_checkpoint_free, run_training, stages_from_steps
+from .enet import encoder_for, load_enet
+from .detector import train_on_chunks
+from .loop import ConstantThenDecay, check_checkpoint_free, stages_from_steps, write_training_summary
 
 __all__ = ["VARIANTS", "RECIPES", "SISRecipe", "CHECKPOINT_KIND", "build_model", "training_box_sizes", "train_sis",
            "load_sis", "checkpoint_path", "evaluate_variants"]
@@ -89,16 +90,7 @@ def _check_variant(variant: str) -> tuple[bool, int]:
 
 def build_model(config: SISConfig, enet_path=None, device="cpu") -> SIS3D:
     """A :class:`SIS3D` for ``config``, with the trained 2D encoder from ``enet_path`` when it uses colour."""
-    encoder = None
-    if config.use_color:
-        if enet_path is None:
-            raise ValueError("this configuration uses colour: pass enet_path (train it with "
-                             "`python -m priors3d train enet`)")
-        encoder = load_enet(enet_path, device=device)
-        if encoder.feature_channels != config.color_channels:
-            raise ValueError(f"the encoder at {enet_path} gives {encoder.feature_channels} feature channels; "
-                             f"the configuration expects color_channels={config.color_channels}")
-    return SIS3D(config, encoder).to(device)
+    return SIS3D(config, encoder_for(config, enet_path, device)).to(device)
 
 
 def training_box_sizes(scans: list[Scan]) -> np.ndarray:
@@ -106,22 +98,6 @@ def training_box_sizes(scans: list[Scan]) -> np.ndarray:
     boxes = [observed_boxes(s.instance, s.num_instances) for s in scans]
     sizes = np.concatenate([b[:, 3:] - b[:, :3] for b in boxes]) if boxes else np.zeros((0, 3))
     return sizes[~np.isnan(sizes[:, 0])]
-
-
-def _optimizer(model: SIS3D, recipe: SISRecipe):
-    params = [p for p in model.parameters() if p.requires_grad]
-    if recipe.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=recipe.lr, momentum=recipe.momentum, weight_decay=recipe.weight_decay)
-    if recipe.optimizer == "adam":
-        return torch.optim.Adam(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
-    raise ValueError(f"optimizer={recipe.optimizer!r}; expected 'sgd' or 'adam'")
-
-
-def dataset_item(dataset: ChunkDataset, position: int, seed: int):
-    """Item number ``position`` of an endless stream of epochs, each a seeded permutation of the dataset."""
-    epoch, index = divmod(position, len(dataset))
-    dataset.set_epoch(epoch)
-    return dataset[int(np.random.default_rng([seed, epoch]).permutation(len(dataset))[index])]
 
 
 def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISRecipe | str = "compact",
@@ -164,23 +140,11 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
                   "train_scans": [s.name for s in scans]}
     dataset = ChunkDataset(scans, num_views=num_views, seed=seed, pad=True)
 
-    def batch(step: int):
-        return [dataset_item(dataset, step * recipe.batch_size + b, seed).to(device) for b in range(recipe.batch_size)]
-
-    def losses(samples, stage: str, step: int) -> dict:
-        return model.losses(samples, stage, generator=torch.Generator().manual_seed(seed * 1_000_003 + step))
-
-    run = run_training(model, _optimizer(model, recipe), stages=stages_from_steps(STAGES, recipe.steps),
-                       loss_fn=losses, batch_fn=batch, lr_at=recipe.schedule(), kind=CHECKPOINT_KIND,
-                       config=run_config, checkpoint=path, checkpoint_every=recipe.checkpoint_every, resume=resume,
-                       overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
-    log = [{k: round(v, 5) if isinstance(v, float) and k != "seconds" else v for k, v in row.items()}
-           for row in run.log]
-    summary = {"variant": variant, "steps": int(sum(recipe.steps)), "resumed_from": run.resumed_from,
-               "train_seconds": round(run.seconds, 1), "stage_seconds": run.stage_seconds, "checkpoint": str(path),
-               "final_losses": log[-1] if log else {}}
-    write_json(out / f"sis_{variant}_train.json", {**summary, "log": log})
-    return summary
+    run = train_on_chunks(model, dataset, recipe, stages=stages_from_steps(STAGES, recipe.steps), seed=seed,
+                          device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
+                          overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
+    return write_training_summary(run, out / f"sis_{variant}_train.json", variant=variant,
+                                  steps=int(sum(recipe.steps)), checkpoint=str(path))
 
 
 def load_sis(path, enet_path=None, device="cpu") -> SIS3D:

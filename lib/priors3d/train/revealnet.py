@@ -1,0 +1,195 @@
+"""Training and evaluation recipe of RevealNet (Sections 4.5, 4.6), for datasets made by ``make-data``.
+
+RevealNet trains jointly, end to end, in one stage (Section 4.5.2): every step reads ``batch_size`` random
+training chunks (4.5 m x 4.5 m x full height) with their amodal boxes and complete masks, each with its
+best ``num_views`` frames (<= 5, chosen greedily to cover the most object geometry, Section 4.5.1), and
+minimises the sum of the five losses. Testing runs the model on every whole test scan with all its frames
+in one forward pass.
+
+Variants (the rows of Tables 4.1-4.4): ``revealnet``; ``no-color`` (geometry only); ``no-proxy`` (no global
+completion proxy); ``no-compl`` (detection only: no completion head, no proxy).
+
+Resuming: a checkpoint (``<out>/revealnet_<variant>.pt``) is written every ``checkpoint_every`` steps;
+``resume=True`` continues it, and the chunks and sampling of step ``t`` depend only on ``(seed, t)``, so a
+resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data.datasets import ChunkDataset, load_split
+from ..data.prepare import MAX_CHUNK_FRAMES
+from ..data.scan import Scan
+from ..eval.detection import evaluate_completion, variant_table
+from ..geometry.boxes import boxes_metres_to_voxels
+from ..io import atomic_write_text, write_json
+from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_amodal_boxes
+from ..validation import check_int
+from .checkpoint import load_checkpoint
+from .enet import encoder_for, load_enet
+from .detector import train_on_chunks
+from .loop import ConstantThenDecay, check_checkpoint_free, stages_from_steps, write_training_summary
+
+__all__ = ["VARIANTS", "RECIPES", "RevealNetRecipe", "CHECKPOINT_KIND", "amodal_box_sizes", "build_model",
+           "train_revealnet", "load_revealnet", "checkpoint_path", "evaluate_revealnet_variants"]
+
+#: The kind recorded in RevealNet checkpoints (:mod:`priors3d.train.checkpoint`).
+CHECKPOINT_KIND = "revealnet"
+
+#: variant name -> the :class:`RevealNetConfig` fields it changes (Tables 4.1-4.4's rows).
+VARIANTS = {
+    "revealnet": {},
+    "no-color": {"use_color": False},
+    "no-proxy": {"use_proxy": False},
+    "no-compl": {"use_completion": False, "use_proxy": False},
+}
+
+
+@dataclass(frozen=True)
+class RevealNetRecipe:
+    """Steps, optimiser and learning rate of a RevealNet run (one joint stage).
+
+    The last ``lr_decay_steps`` steps train at ``lr / 10`` (Section 4.5.2 divides by 10 every 100k of 200k
+    steps; rescaled here). ``num_views``: frames per training chunk (Section 4.5.1: <= 5).
+    """
+
+    steps: tuple = (600,)
+    optimizer: str = "adam"
+    lr: float = 1e-3
+    lr_decay_steps: int = 100
+    momentum: float = 0.9
+    weight_decay: float = 0.0
+    batch_size: int = 2
+    num_views: int = MAX_CHUNK_FRAMES
+    checkpoint_every: int = 50
+
+    def __post_init__(self):
+        stages_from_steps(STAGES, self.steps)
+        check_int("lr_decay_steps", self.lr_decay_steps, 0)
+        check_int("batch_size", self.batch_size, 1)
+        check_int("num_views", self.num_views, 0)
+
+    def schedule(self) -> ConstantThenDecay:
+        """Learning rate per step (0-based): ``lr``, and ``lr / 10`` for the last ``lr_decay_steps``."""
+        return ConstantThenDecay(self.lr, int(sum(self.steps)), self.lr_decay_steps)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("checkpoint_every")
+        d["steps"] = list(self.steps)
+        return d
+
+
+RECIPES = {"compact": RevealNetRecipe(), "quick": RevealNetRecipe(steps=(6,), lr_decay_steps=2, checkpoint_every=3)}
+
+
+def checkpoint_path(out_dir, variant: str) -> Path:
+    return Path(out_dir) / f"revealnet_{variant}.pt"
+
+
+def _check_variant(variant: str) -> dict:
+    if variant not in VARIANTS:
+        raise ValueError(f"variant={variant!r} is not a RevealNet variant; expected one of {list(VARIANTS)}")
+    return VARIANTS[variant]
+
+
+def amodal_box_sizes(scans: list[Scan]) -> np.ndarray:
+    """(N, 3) sizes in voxels of the scans' amodal (complete-object) boxes, for the anchors' k-means."""
+    boxes = [boxes_metres_to_voxels(s.boxes.astype(np.float64), s.grid).reshape(-1, 6) for s in scans]
+    boxes = np.concatenate(boxes) if boxes else np.zeros((0, 6))
+    return boxes[:, 3:] - boxes[:, :3]
+
+
+def build_model(config: RevealNetConfig, enet_path=None, device="cpu") -> RevealNet:
+    """A :class:`RevealNet` for ``config``, with the trained 2D encoder from ``enet_path`` when it uses colour."""
+    return RevealNet(config, encoder_for(config, enet_path, device)).to(device)
+
+
+def train_revealnet(data_dir, out_dir, *, variant: str = "revealnet", recipe: RevealNetRecipe | str = "compact",
+                    enet_path=None, seed: int = 0, resume: bool = False, overwrite: bool = False,
+                    progress: bool = True, device="cpu", limit_scans: int | None = None) -> dict:
+    """Train one RevealNet variant on the train split of ``data_dir``; returns a summary dict.
+
+    Args:
+        data_dir: a dataset folder (``python -m priors3d make-data``).
+        out_dir: where ``revealnet_<variant>.pt`` and its training log go.
+        variant: one of :data:`VARIANTS`. recipe: a :class:`RevealNetRecipe` or a name in :data:`RECIPES`.
+        enet_path: the trained 2D encoder (``train enet``); required unless the variant has no colour.
+        seed: fixes the anchors' k-means, chunks, sampling and initialisation.
+        resume: continue from the checkpoint if it exists (its configuration must match).
+        overwrite: without ``resume``, replace an existing checkpoint (otherwise refused).
+        limit_scans: train on the first N training scans only (tests).
+
+    The summary (also ``<out>/revealnet_<variant>_train.json`` with the per-step ``log``) gives
+    ``train_seconds`` of this call and ``stage_seconds`` (forward, backward and updates of the whole run).
+    """
+    changes = _check_variant(variant)
+    recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
+    out = Path(out_dir)
+    path = checkpoint_path(out, variant)
+    check_checkpoint_free(path, resume, overwrite)  # before minutes of loading
+    out.mkdir(parents=True, exist_ok=True)
+    scans = load_split(data_dir, "train", limit=limit_scans)
+    voxel_size = float(scans[0].grid.voxel_size)
+    small, large = anchors_from_amodal_boxes(amodal_box_sizes(scans), voxel_size, seed=seed)
+    config = RevealNetConfig(anchors_small=small, anchors_large=large, voxel_size=voxel_size, **changes)
+    if config.use_color:
+        if enet_path is None:
+            raise ValueError(f"variant {variant!r} uses colour: pass enet_path (train it with "
+                             f"`python -m priors3d train enet`)")
+        config = dataclasses.replace(config, color_channels=load_enet(enet_path).feature_channels)
+    torch.manual_seed(seed)
+    model = build_model(config, enet_path, device)
+    run_config = {"model": config.to_dict(), "recipe": recipe.to_dict(), "variant": variant, "seed": seed,
+                  "train_scans": [s.name for s in scans]}
+    views = recipe.num_views if config.use_color else 0
+    dataset = ChunkDataset(scans, num_views=views, seed=seed, pad=True, boxes="amodal", complete_masks=True)
+
+    run = train_on_chunks(model, dataset, recipe, stages=stages_from_steps(STAGES, recipe.steps), seed=seed,
+                          device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
+                          overwrite=overwrite, progress=progress, desc=f"train RevealNet {variant}")
+    return write_training_summary(run, out / f"revealnet_{variant}_train.json", variant=variant,
+                                  steps=int(sum(recipe.steps)), checkpoint=str(path))
+
+
+def load_revealnet(path, enet_path=None, device="cpu") -> RevealNet:
+    """Load a trained :class:`RevealNet` from ``train_revealnet``'s checkpoint (eval mode)."""
+    state = load_checkpoint(path, map_location=device, kind=CHECKPOINT_KIND)
+    config = RevealNetConfig.from_dict(state["config"]["model"])
+    model = build_model(config, enet_path, device)
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
+                                progress: bool = True) -> dict:
+    """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`);
+    writes ``<out_dir>/revealnet_metrics.json`` and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4)."""
+    models_dir, out = Path(models_dir), Path(out_dir)
+    scans = load_split(data_dir, split)
+    results = {}
+    for variant in variants:
+        _check_variant(variant)
+        model = load_revealnet(checkpoint_path(models_dir, variant), enet_path=models_dir / "enet.pt")
+        results[variant] = evaluate_completion(model, scans, progress=progress, desc=f"evaluate RevealNet {variant}")
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {v: {k: (r[k].to_dict() if r[k] is not None else None) for k in ("completion", "box", "segmentation")}
+               | {"seconds_per_scan": r["seconds_per_scan"], "scans": r["scans"]} for v, r in results.items()}
+    write_json(out / "revealnet_metrics.json", metrics)
+    parts = []
+    for kind, name in (("completion", "Semantic instance completion AP (complete masks over the grid), cf. Table 4.1"),
+                       ("box", "Detection AP (amodal boxes), cf. Table 4.3"),
+                       ("segmentation", "Instance segmentation AP (completion cut to the observed surface), "
+                                        "cf. Table 4.3")):
+        for th in (0.25, 0.5):
+            table = variant_table(results, kind, th)
+            if table:
+                parts.append(f"### {name}, IoU {th}, {split} scans\n\n{table}\n")
+    atomic_write_text(out / "revealnet_tables.md", "\n".join(parts))
+    return results
