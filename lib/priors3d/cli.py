@@ -25,6 +25,9 @@ from pathlib import Path
 
 __all__ = ["main"]
 
+#: Values of ``--device``.
+DEVICES = ("auto", "cpu", "cuda")
+
 
 def _bench(args) -> int:
     from .bench.fusion import run_fusion_benchmark
@@ -203,6 +206,18 @@ def _stage_steps(text: str, stages) -> tuple:
     return steps
 
 
+def _device(name: str) -> str:
+    """``--device``: "auto" is CUDA when torch sees a GPU, else the CPU; "cuda" without a GPU is refused."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device=cuda, but torch sees no CUDA device (torch.cuda.is_available() is False); "
+                         "use --device cpu or auto")
+    return name
+
+
 def _train_variants(args, label: str, stages, recipes: dict, variants: dict, train, stage_times: bool) -> int:
     """``train sis`` / ``train revealnet``: each of ``--variant`` (or all) with ``--preset``'s recipe."""
     names = list(variants) if args.variant == "all" else [args.variant]
@@ -215,7 +230,8 @@ def _train_variants(args, label: str, stages, recipes: dict, variants: dict, tra
             recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, stages))
         for variant in names:
             s = train(_data_dir(args), args.out, variant=variant, recipe=recipe, enet_path=enet, seed=args.seed,
-                      resume=args.resume, overwrite=args.force, progress=not args.no_progress)
+                      resume=args.resume, overwrite=args.force, progress=not args.no_progress,
+                      device=_device(args.device))
             stages_text = f" ({', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items())})" if stage_times else ""
             print(f"{label} {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
                   f"{s['train_seconds']:.0f} s{stages_text} -> {s['checkpoint']}")
@@ -245,7 +261,7 @@ def _eval_sis(args) -> int:
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
         results = evaluate_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
-                                    progress=not args.no_progress)
+                                    progress=not args.no_progress, device=_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -264,7 +280,7 @@ def _eval_revealnet(args) -> int:
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
         results = evaluate_revealnet_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
-                                              progress=not args.no_progress)
+                                              progress=not args.no_progress, device=_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -322,6 +338,7 @@ def _detector_training_arguments(parser, model: str, variants: str, default_vari
     parser.add_argument("--force", action="store_true", help=f"replace an existing --out/{model}_<variant>.pt "
                                                              "(a fresh run)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
 
 
 def _detector_eval_arguments(parser, model: str, out: str, writes: str) -> None:
@@ -332,6 +349,7 @@ def _detector_eval_arguments(parser, model: str, out: str, writes: str) -> None:
     parser.add_argument("--variant", default="all")
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
 
 
 def build_parser() -> argparse.ArgumentParser:

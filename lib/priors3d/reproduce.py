@@ -81,7 +81,7 @@ def _fingerprint(step: Step, library: str) -> str:
 #: Notebook parameters that point at results of earlier steps; passed only to notebooks that declare them.
 def _result_parameters(out: Path, data_dir: Path) -> dict:
     return {"MODELS_DIR": str((out / "models").resolve()), "RESULTS_DIR": str((out / "sis").resolve()),
-            "DATA_DIR": str(data_dir.resolve())}
+            "REVEALNET_RESULTS_DIR": str((out / "revealnet").resolve()), "DATA_DIR": str(data_dir.resolve())}
 
 
 def _notebook_step(notebook: Path, out: Path, quick: bool, data_dir: Path | None = None) -> Step:
@@ -157,13 +157,13 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
 PARALLEL_TRAININGS = 2
 
 
-def _train_variants(data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
-    """``python -m priors3d train sis`` for each variant, ``PARALLEL_TRAININGS`` at a time.
+def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
+    """``python -m priors3d train <model>`` (sis or revealnet) for each variant, ``PARALLEL_TRAININGS`` at a time.
 
-    ``variants`` come cheapest first (as :data:`priors3d.train.sis.VARIANTS`: more views cost more), and
+    ``variants`` come cheapest first (3D-SIS: more views cost more; RevealNet: the full model last), and
     start in reverse order, so the longest runs do not finish last.
     Each run resumes from its checkpoint when ``resume`` (else starts afresh, ``--force``) and logs to
-    ``models/sis_<variant>_train.log``; a failed run
+    ``models/<model>_<variant>_train.log``; a failed run
     raises with the path of its log once the others have finished.
     """
     import subprocess
@@ -174,9 +174,9 @@ def _train_variants(data_dir: Path, models: Path, recipe: str, variants, resume:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
     def train(variant: str) -> str | None:
-        command = [sys.executable, "-m", "priors3d", "train", "sis", "--preset", recipe, "--data-dir", str(data_dir),
+        command = [sys.executable, "-m", "priors3d", "train", model, "--preset", recipe, "--data-dir", str(data_dir),
                    "--out", str(models), "--variant", variant, "--resume" if resume else "--force", "--no-progress"]
-        log = models / f"sis_{variant}_train.log"
+        log = models / f"{model}_{variant}_train.log"
         with open(log, "w") as handle:
             code = subprocess.run(command, env=env, stdout=handle, stderr=subprocess.STDOUT).returncode
         return None if code == 0 else f"{variant} (exit {code}, see {log})"
@@ -184,15 +184,16 @@ def _train_variants(data_dir: Path, models: Path, recipe: str, variants, resume:
     with ThreadPoolExecutor(max_workers=PARALLEL_TRAININGS) as pool:
         failed = [f for f in pool.map(train, reversed(variants)) if f]
     if failed:
-        raise RuntimeError(f"3D-SIS training failed: {'; '.join(failed)}")
+        raise RuntimeError(f"{model} training failed: {'; '.join(failed)}")
 
 
 def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
-    """Train the 2D encoder, train every 3D-SIS variant, evaluate them (Chapter 3's tables)."""
+    """Train the 2D encoder, train and evaluate every 3D-SIS variant (Chapter 3's tables) and every RevealNet
+    variant (Chapter 4's)."""
     from .train.sis import VARIANTS
 
     data_dir = Path(data_dir) if data_dir is not None else default_data_dir(quick)
-    models, sis_out = out / "models", out / "sis"
+    models, sis_out, revealnet_out = out / "models", out / "sis", out / "revealnet"
     recipe = "quick" if quick else "compact"
     enet_steps = 3 if quick else None
 
@@ -206,7 +207,7 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
     variants = tuple(VARIANTS)
     steps.append(Step("train sis", [{"recipe": recipe, "variants": variants, "parallel": PARALLEL_TRAININGS}],
                       [models / f"sis_{v}.pt" for v in variants],
-                      lambda resume: _train_variants(data_dir, models, recipe, variants, resume)))
+                      lambda resume: _train_variants("sis", data_dir, models, recipe, variants, resume)))
 
     def eval_step(resume: bool):
         from .train.sis import evaluate_variants
@@ -215,6 +216,23 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
 
     steps.append(Step("eval sis", [{"recipe": recipe}], [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"],
                       eval_step))
+
+    from .train.revealnet import VARIANTS as REVEALNET_VARIANTS
+
+    reveal_variants = tuple(reversed(REVEALNET_VARIANTS))  # cheapest first: no-compl ... revealnet
+    steps.append(Step("train revealnet", [{"recipe": recipe, "variants": reveal_variants,
+                                           "parallel": PARALLEL_TRAININGS}],
+                      [models / f"revealnet_{v}.pt" for v in reveal_variants],
+                      lambda resume: _train_variants("revealnet", data_dir, models, recipe, reveal_variants, resume)))
+
+    def eval_revealnet_step(resume: bool):
+        from .train.revealnet import evaluate_revealnet_variants
+
+        evaluate_revealnet_variants(data_dir, models, revealnet_out, tuple(REVEALNET_VARIANTS), progress=False)
+
+    steps.append(Step("eval revealnet", [{"recipe": recipe}],
+                      [revealnet_out / "revealnet_metrics.json", revealnet_out / "revealnet_tables.md"],
+                      eval_revealnet_step))
     return steps
 
 
@@ -326,7 +344,13 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "enet": read_json(out / "models" / "enet_metrics.json", default=None),
         "sis": read_json(out / "sis" / "sis_metrics.json", default=None),
         "sis_tables": (out / "sis" / "sis_tables.md").read_text() if (out / "sis" / "sis_tables.md").exists() else None,
+        "revealnet": read_json(out / "revealnet" / "revealnet_metrics.json", default=None),
+        "revealnet_tables": _read_text(out / "revealnet" / "revealnet_tables.md"),
     }
+
+
+def _read_text(path: Path) -> str | None:
+    return path.read_text() if path.exists() else None
 
 
 def _fmt(value) -> str:
@@ -358,11 +382,12 @@ def _markdown_table(rows: list[dict]) -> list[str]:
     return lines + ["| " + " | ".join(_fmt(row.get(c, "")) for c in columns) + " |" for row in rows]
 
 
-def _forward_time_table(sis: dict) -> list[str]:
-    """Table 4.7's analogue: forward seconds (with masks) of each variant by scan size, smallest scan first."""
-    variants = list(sis)
-    scans = sorted(sis[variants[0]]["scans"], key=lambda e: int(np.prod(e["shape"])))
-    seconds = {v: {e["name"]: e["seconds"] for e in sis[v]["scans"]} for v in variants}
+def _forward_time_table(results: dict) -> list[str]:
+    """Table 4.7's analogue: forward seconds (with masks) of each variant (a model's per-variant metrics) by
+    scan size, smallest scan first."""
+    variants = list(results)
+    scans = sorted(results[variants[0]]["scans"], key=lambda e: int(np.prod(e["shape"])))
+    seconds = {v: {e["name"]: e["seconds"] for e in results[v]["scans"]} for v in variants}
     lines = ["", "Forward pass time by scan size (cf. Table 4.7; seconds, with masks, colour variants with all frames):", "",
              "| scan | grid (voxels) | voxels | frames | " + " | ".join(variants) + " |",
              "| --- | --- | ---: | ---: | " + " | ".join("---:" for _ in variants) + " |"]
@@ -448,6 +473,14 @@ def render_report(metrics: dict) -> str:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
             lines += _forward_time_table(metrics["sis"])
+    if metrics.get("revealnet_tables"):
+        lines += ["", "## RevealNet on the test scans (`python -m priors3d train revealnet`, "
+                      "`python -m priors3d eval revealnet`)", "", metrics["revealnet_tables"]]
+        timing = [(v, m["seconds_per_scan"]) for v, m in (metrics.get("revealnet") or {}).items()]
+        if timing:
+            lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
+                      + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
+            lines += _forward_time_table(metrics["revealnet"])
     bp = metrics.get("bench_backprojection")
     if bp:
         s = bp["settings"]

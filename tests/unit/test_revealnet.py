@@ -296,15 +296,38 @@ def test_cli_trains_and_evaluates_revealnet(tmp_path, capsys):
     from priors3d.cli import main
 
     args = ["train", "revealnet", "--data-dir", str(SAMPLE), "--out", str(tmp_path), "--variant", "no-color",
-            "--preset", "quick", "--steps", "2", "--no-progress"]
+            "--preset", "quick", "--steps", "2", "--no-progress", "--device", "auto"]
     assert main(args) == 0
     assert "RevealNet no-color: 2 steps" in capsys.readouterr().out
     assert main(args) == 2 and "--resume" in capsys.readouterr().err
-    assert main(args[:-3] + ["--steps", "2,2", "--force"]) == 2
+    assert main(args[:-5] + ["--steps", "2,2", "--force"]) == 2
     assert "expected 1 positive integers" in capsys.readouterr().err
     assert main(["eval", "revealnet", "--data-dir", str(SAMPLE), "--models", str(tmp_path), "--out",
                  str(tmp_path / "eval"), "--variant", "no-color", "--split", "val", "--no-progress"]) == 0
     assert "semantic instance completion AP" in capsys.readouterr().out
+    if not torch.cuda.is_available():
+        assert main(args[:-1] + ["cuda", "--force"]) == 2 and "torch sees no CUDA device" in capsys.readouterr().err
     tables = (tmp_path / "eval" / "revealnet_tables.md").read_text()
     for title in ("Semantic instance completion AP", "Detection AP (amodal boxes)", "Instance segmentation AP"):
         assert tables.count(title) == 2  # IoU 0.25 and 0.5
+
+
+def test_completion_ap_split_by_completeness(scans):
+    from priors3d.eval.detection import ap_by_completeness
+
+    scan = scans[0]
+    frac = np.asarray(scan.completeness)
+    edges = (0.0, float(np.median(frac)), 1.0)  # two bins holding objects
+    low = frac <= edges[1]
+    assert low.any() and (~low).any()
+    perfect = evaluate_completion(Oracle(lambda *a: a), [scan], progress=False)
+    rows = ap_by_completeness(perfect["instances"], perfect["completeness"], edges)
+    assert [r["objects"] for r in rows] == [int(low.sum()), int((~low).sum())]
+    assert all(r["map"] == pytest.approx(1.0) for r in rows)
+    keep = np.flatnonzero(~low)  # predict only the more complete objects
+    partial = evaluate_completion(Oracle(lambda b, l, s, m: (b[keep], l[keep], s[keep], m[keep])), [scan],
+                                  progress=False)
+    rows = ap_by_completeness(partial["instances"], partial["completeness"], edges)
+    assert rows[0]["map"] == 0.0 and rows[1]["map"] == pytest.approx(1.0)  # no false positives leak across bins
+    with pytest.raises(ValueError, match="edges"):
+        ap_by_completeness(partial["instances"], partial["completeness"], (0.2, 1.0))

@@ -25,7 +25,7 @@ from ..data.scan import Scan
 from .instances import Instances, evaluate_instances
 
 __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
-           "evaluate_completion", "variant_table"]
+           "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table"]
 
 DOMAINS = ("surface", "grid")
 _CLASS_IDS = [semantic_id(i) for i in range(len(THING_NAMES))]
@@ -69,12 +69,18 @@ def predicted_instances(sample: DetectionSample, detections, domain: str = "surf
     index = domain_indices(sample, domain)
     count = len(detections.boxes)
     if detections.masks is not None and count:
-        masks = detections.masks.reshape(count, -1)[:, index].numpy()
+        masks = detections.masks.reshape(count, -1).cpu()[:, index].numpy()
     else:
         masks = np.zeros((count, len(index)), dtype=bool)
     classes = np.array([semantic_id(int(c)) for c in detections.labels], dtype=np.int64)
-    return Instances(classes=classes, masks=masks, boxes=detections.boxes.numpy().astype(np.float64),
-                     scores=detections.scores.numpy().astype(np.float64))
+    return Instances(classes=classes, masks=masks, boxes=detections.boxes.cpu().numpy().astype(np.float64),
+                     scores=detections.scores.cpu().numpy().astype(np.float64))
+
+
+def _model_device(model) -> torch.device:
+    """Where ``model``'s parameters live (the CPU for a model without parameters), so samples follow it."""
+    parameter = next(iter(model.parameters()), None) if hasattr(model, "parameters") else None
+    return torch.device("cpu") if parameter is None else parameter.device
 
 
 def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxes: str = "observed",
@@ -98,7 +104,7 @@ def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxe
     for scan in tqdm(scans, desc=desc, disable=not progress):
         sample = detection_sample(scan, boxes=boxes, complete_masks=domain == "grid")
         start = time.perf_counter()
-        det = model.predict(sample, with_masks=with_masks)
+        det = model.predict(sample.to(_model_device(model)), with_masks=with_masks)
         timings.append({"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
                         "seconds": round(time.perf_counter() - start, 3)})
         gt, void = scan_instances(sample, domain)
@@ -129,13 +135,14 @@ def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc
         scans: the scans, each whole with all its frames.
     Returns:
         ``{"completion": APTable | None, "box": APTable, "segmentation": APTable | None,
-        "seconds_per_scan": float, "scans": [...], "instances": [(name, predicted, complete GT), ...]}``.
+        "seconds_per_scan": float, "scans": [...], "instances": [(name, predicted, complete GT), ...],
+        "completeness": [(G,) visible / complete voxels of each GT object, per scan]}``.
     """
     complete_preds, complete_gts, surface_preds, surface_gts, voids, timings = [], [], [], [], [], []
     for scan in tqdm(scans, desc=desc, disable=not progress):
         amodal = detection_sample(scan, boxes="amodal", complete_masks=True)
         start = time.perf_counter()
-        det = model.predict(amodal, with_masks=True)
+        det = model.predict(amodal.to(_model_device(model)), with_masks=True)
         timings.append({"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
                         "seconds": round(time.perf_counter() - start, 3)})
         complete_gts.append(scan_instances(amodal, "grid")[0])
@@ -152,7 +159,58 @@ def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc
                     if has_masks else None)
     return {"completion": completion, "box": box, "segmentation": segmentation,
             "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])), "scans": timings,
-            "instances": [(s.name, p, g) for s, p, g in zip(scans, complete_preds, complete_gts)]}
+            "instances": [(s.name, p, g) for s, p, g in zip(scans, complete_preds, complete_gts)],
+            "completeness": [np.asarray(s.completeness, dtype=np.float64) for s in scans]}
+
+
+#: Edges of the completeness bins of :func:`ap_by_completeness` (Figure 4.5 splits by degree of completeness).
+COMPLETENESS_BINS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def ap_by_completeness(instances, completeness, edges=COMPLETENESS_BINS, threshold: float = 0.5) -> list[dict]:
+    """Completion AP at ``threshold`` split by how complete each object's input is (Figure 4.5).
+
+    For the bin (lo, hi] (the first also takes lo) the ground truth keeps the objects whose visible /
+    complete voxel fraction lies in it. A prediction whose mask IoU exceeds ``threshold`` with a same-class
+    object of another bin is left out rather than counted as a false positive, as the benchmark leaves out
+    predictions on objects it does not evaluate (its rule for too-small instances).
+
+    Args:
+        instances: per scan ``(name, predicted Instances, complete GT Instances)`` (:func:`evaluate_completion`).
+        completeness: per scan (G,) fractions in [0, 1], row g for GT row g.
+        edges: increasing bin edges from 0 to 1.
+    Returns:
+        one dict per bin: ``{"bin": [lo, hi], "objects": int, "map": mean AP over classes with objects (NaN
+        when none), "ap": {class: AP}}``.
+    """
+    edges = [float(e) for e in edges]
+    if len(edges) < 2 or edges != sorted(edges) or edges[0] != 0.0 or edges[-1] != 1.0:
+        raise ValueError(f"edges={edges} must increase from 0.0 to 1.0")
+    if len(completeness) != len(instances):
+        raise ValueError(f"completeness has {len(completeness)} entries; expected one per scan ({len(instances)})")
+    rows = []
+    for b, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        preds, gts, count = [], [], 0
+        for (_, pred, gt), frac in zip(instances, completeness):
+            frac = np.asarray(frac, dtype=np.float64)
+            if frac.shape != (len(gt),):
+                raise ValueError(f"completeness of a scan has shape {frac.shape}; expected ({len(gt)},)")
+            inside = (frac > lo) & (frac <= hi) | ((frac == lo) & (b == 0))
+            count += int(inside.sum())
+            inter = pred.masks.astype(np.float32) @ gt.masks.astype(np.float32).T
+            union = pred.sizes[:, None] + gt.sizes[None, :] - inter
+            iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+            same = pred.classes[:, None] == gt.classes[None, :]
+            other_bin = ((iou > threshold) & same & ~inside[None, :]).any(axis=1)
+            keep = ~other_bin
+            preds.append(Instances(pred.classes[keep], pred.masks[keep], None if pred.boxes is None else pred.boxes[keep],
+                                   pred.scores[keep]))
+            gts.append(Instances(gt.classes[inside], gt.masks[inside],
+                                 None if gt.boxes is None else gt.boxes[inside]))
+        table = evaluate_instances(preds, gts, _CLASS_IDS, iou_thresholds=(threshold,), kind="mask")
+        ap = {name: float(v) for name, v, n in zip(table.class_names, table.ap[:, 0], table.num_gt) if n > 0}
+        rows.append({"bin": [lo, hi], "objects": count, "map": float(table.mean[0]), "ap": ap})
+    return rows
 
 
 def variant_table(results: dict, kind: str, threshold: float) -> str:

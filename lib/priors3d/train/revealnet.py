@@ -26,7 +26,7 @@ import torch
 from ..data.datasets import ChunkDataset, load_split
 from ..data.prepare import MAX_CHUNK_FRAMES
 from ..data.scan import Scan
-from ..eval.detection import evaluate_completion, variant_table
+from ..eval.detection import ap_by_completeness, evaluate_completion, variant_table
 from ..geometry.boxes import boxes_metres_to_voxels
 from ..io import atomic_write_text, write_json
 from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_amodal_boxes
@@ -35,12 +35,17 @@ from .checkpoint import load_checkpoint
 from .enet import encoder_for, load_enet
 from .detector import train_on_chunks
 from .loop import ConstantThenDecay, check_checkpoint_free, stages_from_steps, write_training_summary
+from .sis import checkpoint_path as sis_checkpoint_path
+from .sis import load_sis
 
 __all__ = ["VARIANTS", "RECIPES", "RevealNetRecipe", "CHECKPOINT_KIND", "amodal_box_sizes", "build_model",
            "train_revealnet", "load_revealnet", "checkpoint_path", "evaluate_revealnet_variants"]
 
 #: The kind recorded in RevealNet checkpoints (:mod:`priors3d.train.checkpoint`).
 CHECKPOINT_KIND = "revealnet"
+
+#: The 3D-SIS variant that the evaluation scores beside RevealNet (Tables 4.3 / 4.4's "3D-SIS" row).
+SIS_REFERENCE = "geo+5views"
 
 #: variant name -> the :class:`RevealNetConfig` fields it changes (Tables 4.1-4.4's rows).
 VARIANTS = {
@@ -168,28 +173,61 @@ def load_revealnet(path, enet_path=None, device="cpu") -> RevealNet:
 
 
 def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
-                                progress: bool = True) -> dict:
-    """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`);
-    writes ``<out_dir>/revealnet_metrics.json`` and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4)."""
+                                progress: bool = True, sis_variant: str | None = SIS_REFERENCE,
+                                device="cpu") -> dict:
+    """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`)
+    and write ``<out_dir>/revealnet_metrics.json`` and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, and the
+    completion AP by completeness of Figure 4.5).
+
+    ``sis_variant``: the trained 3D-SIS variant (``models_dir/sis_<variant>.pt``) scored on the same scans as the
+    row "3D-SIS" when its checkpoint exists (its masks are the observed surface only); None: no such row.
+    ``device``: where the models run (the scores are computed on the CPU).
+    """
     models_dir, out = Path(models_dir), Path(out_dir)
     scans = load_split(data_dir, split)
+    enet = models_dir / "enet.pt"
     results = {}
+    if sis_variant is not None and sis_checkpoint_path(models_dir, sis_variant).exists():
+        sis = load_sis(sis_checkpoint_path(models_dir, sis_variant), enet_path=enet, device=device)
+        results["3D-SIS"] = evaluate_completion(sis, scans, progress=progress, desc=f"evaluate 3D-SIS {sis_variant}")
     for variant in variants:
         _check_variant(variant)
-        model = load_revealnet(checkpoint_path(models_dir, variant), enet_path=models_dir / "enet.pt")
+        model = load_revealnet(checkpoint_path(models_dir, variant), enet_path=enet, device=device)
         results[variant] = evaluate_completion(model, scans, progress=progress, desc=f"evaluate RevealNet {variant}")
+    for r in results.values():
+        r["by_completeness"] = (ap_by_completeness(r["instances"], r["completeness"])
+                                if r["completion"] is not None else None)
     out.mkdir(parents=True, exist_ok=True)
     metrics = {v: {k: (r[k].to_dict() if r[k] is not None else None) for k in ("completion", "box", "segmentation")}
-               | {"seconds_per_scan": r["seconds_per_scan"], "scans": r["scans"]} for v, r in results.items()}
+               | {"by_completeness": r["by_completeness"], "seconds_per_scan": r["seconds_per_scan"],
+                  "scans": r["scans"]} for v, r in results.items()}
+    if "3D-SIS" in metrics:
+        metrics["3D-SIS"]["variant"] = sis_variant
     write_json(out / "revealnet_metrics.json", metrics)
     parts = []
     for kind, name in (("completion", "Semantic instance completion AP (complete masks over the grid), cf. Table 4.1"),
                        ("box", "Detection AP (amodal boxes), cf. Table 4.3"),
-                       ("segmentation", "Instance segmentation AP (completion cut to the observed surface), "
+                       ("segmentation", "Instance segmentation AP (masks cut to the observed surface), "
                                         "cf. Table 4.3")):
         for th in (0.25, 0.5):
             table = variant_table(results, kind, th)
             if table:
                 parts.append(f"### {name}, IoU {th}, {split} scans\n\n{table}\n")
-    atomic_write_text(out / "revealnet_tables.md", "\n".join(parts))
+    parts.append(_completeness_table(results, split))
+    atomic_write_text(out / "revealnet_tables.md", "\n".join(p for p in parts if p))
     return results
+
+
+def _completeness_table(results: dict, split: str) -> str:
+    """Markdown: completion mAP@0.5 per completeness bin (rows: variants with masks), cf. Figure 4.5."""
+    rows = {v: r["by_completeness"] for v, r in results.items() if r.get("by_completeness")}
+    if not rows:
+        return ""
+    bins = next(iter(rows.values()))
+    header = ["variant"] + [f"({b['bin'][0]:.2f}, {b['bin'][1]:.2f}], {b['objects']} objects" for b in bins]
+    lines = [f"### Completion mAP@0.5 by completeness of the input (visible / complete voxels), cf. Figure 4.5, "
+             f"{split} scans\n", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for variant, bins in rows.items():
+        lines.append("| " + " | ".join([variant] + ["n/a" if np.isnan(b["map"]) else f"{100 * b['map']:.1f}"
+                                                    for b in bins]) + " |")
+    return "\n".join(lines) + "\n"

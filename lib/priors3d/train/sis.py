@@ -158,13 +158,14 @@ def load_sis(path, enet_path=None, device="cpu") -> SIS3D:
 
 # --- evaluation ---------------------------------------------------------------------------------------------
 def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
-                      progress: bool = True, write_benchmark_files: bool = True) -> dict:
+                      progress: bool = True, write_benchmark_files: bool = True, device="cpu") -> dict:
     """Evaluate trained variants on a split's whole scans; write the tables, metrics and benchmark files.
 
     Writes ``<out_dir>/sis_metrics.json`` (per-variant APTables and forward timings), ``<out_dir>/sis_tables.md``
     (the analogues of Tables 3.3 and 3.5 at IoU 0.25 and 0.5) and, for the last variant, the predictions
     and ground truth in the ScanNet benchmark format under ``<out_dir>/benchmark/{pred,gt}`` (one line per
-    voxel of the evaluation domain), which ``python -m priors3d eval-instances`` reads.
+    voxel of the evaluation domain), which ``python -m priors3d eval-instances`` reads. ``device``: where the
+    models run (the scores are computed on the CPU).
     """
     models_dir, out = Path(models_dir), Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -173,7 +174,7 @@ def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), s
     results = {}
     for variant in variants:
         _check_variant(variant)
-        model = load_sis(checkpoint_path(models_dir, variant), enet_path=enet)
+        model = load_sis(checkpoint_path(models_dir, variant), enet_path=enet, device=device)
         results[variant] = evaluate_detector(model, scans, progress=progress, desc=f"evaluate 3D-SIS {variant}")
     if write_benchmark_files and variants:
         for name, pred, gt in results[variants[-1]]["instances"]:
