@@ -11,6 +11,7 @@ Commands:
     train sis       train 3D-SIS variants (geo, geo+1view, geo+3views, geo+5views) in stages (resumable)
     eval sis        evaluate trained 3D-SIS variants on whole test scans: AP tables, benchmark files
     train revealnet train RevealNet variants (revealnet, no-color, no-proxy, no-compl) jointly (resumable)
+    train completion  train the scene / shape completion networks of RevealNet's decoupled baselines
     eval revealnet  evaluate trained RevealNet variants on whole test scans: completion, detection, segmentation AP
     eval-instances  instance AP of a ScanNet-benchmark-format prediction folder against a GT folder
 """
@@ -255,6 +256,29 @@ def _train_revealnet(args) -> int:
     return _train_variants(args, "RevealNet", STAGES, RECIPES, VARIANTS, train_revealnet, stage_times=False)
 
 
+def _train_completion(args) -> int:
+    from .train.completion import NETWORKS, RECIPES, train_completion
+
+    networks = list(NETWORKS) if args.network == "all" else [args.network]
+    try:
+        for network in networks:
+            if args.preset not in RECIPES.get(network, {}):
+                raise ValueError(f"--network={network!r} / --preset={args.preset!r}; expected networks "
+                                 f"{list(NETWORKS)} and presets {sorted(RECIPES['scene'])}")
+            recipe = RECIPES[network][args.preset]
+            if args.steps is not None:
+                recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, (network,)))
+            s = train_completion(_data_dir(args), args.out, network=network, recipe=recipe, seed=args.seed,
+                                 resume=args.resume, overwrite=args.force, progress=not args.no_progress,
+                                 device=_device(args.device))
+            print(f"{network} completion: {s['steps']} steps (resumed from {s['resumed_from']}) in "
+                  f"{s['train_seconds']:.0f} s -> {s['checkpoint']}")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _eval_sis(args) -> int:
     from .train.sis import VARIANTS, evaluate_variants
 
@@ -325,13 +349,15 @@ def _eval_instances(args) -> int:
     return 0
 
 
-def _detector_training_arguments(parser, model: str, variants: str, default_variant: str, steps_help: str) -> None:
+def _detector_training_arguments(parser, model: str, variants: str | None, default_variant: str | None,
+                                 steps_help: str) -> None:
     parser.add_argument("--preset", default="compact", help="training recipe: compact (full budget) or quick")
     parser.add_argument("--data-dir", default=None, help="dataset folder (default: $PRIORS3D_DATA_DIR or "
                                                          "~/.cache/priors3d/datasets/compact-seed0)")
     parser.add_argument("--out", default="results/models", help=f"folder for {model}_<variant>.pt (and enet.pt)")
-    parser.add_argument("--variant", default=default_variant, help=variants)
-    parser.add_argument("--enet", default=None, help="trained 2D encoder (default: --out/enet.pt)")
+    if variants:  # the detectors; the completion networks have neither variants nor colour
+        parser.add_argument("--variant", default=default_variant, help=variants)
+        parser.add_argument("--enet", default=None, help="trained 2D encoder (default: --out/enet.pt)")
     parser.add_argument("--steps", default=None, help=steps_help)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help=f"continue from --out/{model}_<variant>.pt if it exists")
@@ -435,6 +461,12 @@ def build_parser() -> argparse.ArgumentParser:
                                  "steps of the one joint stage (default: the preset's, see "
                                  "priors3d.train.revealnet.RECIPES)")
     reveal.set_defaults(run=_train_revealnet)
+    compl = train_sub.add_parser("completion", help="train the completion networks of RevealNet's decoupled "
+                                                    "baselines (SC + IS, IS + SC; Table 4.1)")
+    _detector_training_arguments(compl, "<network>_completion", None, None, "steps of its one stage (default: the preset's, "
+                                 "see priors3d.train.completion.RECIPES)")
+    compl.add_argument("--network", default="all", help="scene, shape or all")
+    compl.set_defaults(run=_train_completion)
 
     evaluate = sub.add_parser("eval", help="evaluate a trained model")
     eval_sub = evaluate.add_subparsers(dest="model", required=True)

@@ -51,6 +51,7 @@ __all__ = [
     "lesson_data_dir",
     "GEOMETRY_CHANNELS",
     "DetectionSample",
+    "padded_shape",
     "split_paths",
     "load_split",
     "geometry_input",
@@ -147,6 +148,11 @@ def geometry_input(scan: Scan) -> torch.Tensor:
     observed = scan.weight > 0
     tsdf = np.where(observed, np.clip(scan.tsdf / trunc, -1.0, 1.0), -1.0).astype(np.float32)
     return torch.from_numpy(np.stack([tsdf, observed.astype(np.float32)]))
+
+
+def padded_shape(shape, multiple: int) -> tuple:
+    """``shape`` with each size rounded up to a multiple of ``multiple`` (what a network of that stride reads)."""
+    return tuple(int(-(-int(d) // int(multiple)) * int(multiple)) for d in shape)
 
 
 @dataclass

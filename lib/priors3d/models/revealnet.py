@@ -36,7 +36,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample
+from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample, padded_shape
 from ..geometry.boxes import box_iou, clip_boxes
 from ..nn.anchors import kmeans_anchor_sizes, split_anchor_sizes
 from ..nn.blocks import Bottleneck3d, conv3d, norm3d
@@ -151,10 +151,6 @@ class Completions:
     proxy: torch.Tensor | None = None
 
 
-def _padded_shape(shape, multiple: int) -> tuple:
-    return tuple(int(-(-d // multiple) * multiple) for d in shape)
-
-
 def proxy_target(samples) -> torch.Tensor:
     """(B, 1, X, Y, Z) float32 target of the global completion proxy (Section 4.4.3): 1 where any complete
     object of the sample is, the union of ``DetectionSample.complete``, else 0."""
@@ -212,7 +208,7 @@ class RevealNet(ColorDetector):
             raise ValueError("RevealNet trains on complete masks: make samples with complete_masks=True")
         shapes = {tuple(s.geometry.shape[1:]) for s in samples}
         if len(shapes) == 1:  # pad to the backbone's stride (unobserved voxels at the high end)
-            target = _padded_shape(shapes.pop(), self.backbone.stride)
+            target = padded_shape(shapes.pop(), self.backbone.stride)
             samples = [s.padded(target) for s in samples]
         maps, shape = self.features(samples)
         levels = [maps["F2"], maps["F3"]]
@@ -278,11 +274,11 @@ class RevealNet(ColorDetector):
         self.eval()
         try:
             shape = tuple(sample.geometry.shape[1:])
-            padded = sample.padded(_padded_shape(shape, self.backbone.stride))
-            maps, padded_shape = self.features([padded])
+            padded = sample.padded(padded_shape(shape, self.backbone.stride))
+            maps, volume = self.features([padded])
             levels = [maps["F2"], maps["F3"]]
-            proposals, _ = self.rpn(levels, padded_shape)
-            boxes, labels, scores = self.roi_head.predict(levels, proposals, padded_shape)[0]
+            proposals, _ = self.rpn(levels, volume)
+            boxes, labels, scores = self.roi_head.predict(levels, proposals, volume)[0]
             boxes = clip_boxes(boxes, shape)
             solid = (torch.round(boxes[:, :3]) < torch.round(boxes[:, 3:])).all(dim=1)
             boxes, labels, scores = boxes[solid], labels[solid], scores[solid]

@@ -32,6 +32,7 @@ from ..io import atomic_write_text, write_json
 from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_amodal_boxes
 from ..validation import check_int
 from .checkpoint import load_checkpoint
+from .completion import decoupled_baselines
 from .enet import encoder_for, load_enet
 from .detector import train_on_chunks
 from .loop import ConstantThenDecay, check_checkpoint_free, stages_from_steps, write_training_summary
@@ -174,22 +175,27 @@ def load_revealnet(path, enet_path=None, device="cpu") -> RevealNet:
 
 def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
                                 progress: bool = True, sis_variant: str | None = SIS_REFERENCE,
-                                device="cpu") -> dict:
+                                device="cpu", limit_scans: int | None = None) -> dict:
     """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`)
     and write ``<out_dir>/revealnet_metrics.json`` and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, and the
     completion AP by completeness of Figure 4.5).
 
     ``sis_variant``: the trained 3D-SIS variant (``models_dir/sis_<variant>.pt``) scored on the same scans as the
-    row "3D-SIS" when its checkpoint exists (its masks are the observed surface only); None: no such row.
-    ``device``: where the models run (the scores are computed on the CPU).
+    row "3D-SIS" when its checkpoint exists (its masks are the observed surface only), with the decoupled
+    baselines "SC + IS" and "IS + SC" built on it whose networks ``models_dir`` holds
+    (:func:`~priors3d.train.completion.decoupled_baselines`); None: no such rows.
+    ``device``: where the models run (the scores are computed on the CPU). ``limit_scans``: the first N scans of
+    the split only (tests).
     """
     models_dir, out = Path(models_dir), Path(out_dir)
-    scans = load_split(data_dir, split)
+    scans = load_split(data_dir, split, limit=limit_scans)
     enet = models_dir / "enet.pt"
     results = {}
     if sis_variant is not None and sis_checkpoint_path(models_dir, sis_variant).exists():
         sis = load_sis(sis_checkpoint_path(models_dir, sis_variant), enet_path=enet, device=device)
         results["3D-SIS"] = evaluate_completion(sis, scans, progress=progress, desc=f"evaluate 3D-SIS {sis_variant}")
+        for name, baseline in decoupled_baselines(models_dir, sis, device).items():
+            results[name] = evaluate_completion(baseline, scans, progress=progress, desc=f"evaluate {name}")
     for variant in variants:
         _check_variant(variant)
         model = load_revealnet(checkpoint_path(models_dir, variant), enet_path=enet, device=device)
