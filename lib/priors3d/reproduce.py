@@ -157,15 +157,10 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
 PARALLEL_TRAININGS = 2
 
 
-def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
-    """``python -m priors3d train <model>`` (sis or revealnet) for each variant, ``PARALLEL_TRAININGS`` at a time.
-
-    ``variants`` come cheapest first (3D-SIS: more views cost more; RevealNet: the full model last), and
-    start in reverse order, so the longest runs do not finish last.
-    Each run resumes from its checkpoint when ``resume`` (else starts afresh, ``--force``) and logs to
-    ``models/<model>_<variant>_train.log``; a failed run
-    raises with the path of its log once the others have finished.
-    """
+def _train_in_parallel(jobs: list, models: Path, what: str) -> None:
+    """Run ``python -m priors3d train ...`` jobs, ``PARALLEL_TRAININGS`` at a time, each a process with one torch
+    thread. ``jobs``: (name, arguments after ``train``, log file) in start order; a failed job raises with the
+    path of its log once the others have finished."""
     import subprocess
     import sys
     from concurrent.futures import ThreadPoolExecutor
@@ -173,18 +168,30 @@ def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, varia
     models.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
-    def train(variant: str) -> str | None:
-        command = [sys.executable, "-m", "priors3d", "train", model, "--preset", recipe, "--data-dir", str(data_dir),
-                   "--out", str(models), "--variant", variant, "--resume" if resume else "--force", "--no-progress"]
-        log = models / f"{model}_{variant}_train.log"
+    def train(job) -> str | None:
+        name, arguments, log = job
         with open(log, "w") as handle:
-            code = subprocess.run(command, env=env, stdout=handle, stderr=subprocess.STDOUT).returncode
-        return None if code == 0 else f"{variant} (exit {code}, see {log})"
+            code = subprocess.run([sys.executable, "-m", "priors3d", "train", *arguments], env=env, stdout=handle,
+                                  stderr=subprocess.STDOUT).returncode
+        return None if code == 0 else f"{name} (exit {code}, see {log})"
 
     with ThreadPoolExecutor(max_workers=PARALLEL_TRAININGS) as pool:
-        failed = [f for f in pool.map(train, reversed(variants)) if f]
+        failed = [f for f in pool.map(train, jobs) if f]
     if failed:
-        raise RuntimeError(f"{model} training failed: {'; '.join(failed)}")
+        raise RuntimeError(f"{what} training failed: {'; '.join(failed)}")
+
+
+def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
+    """``python -m priors3d train <model>`` (sis or revealnet) for each variant, two at a time.
+
+    ``variants`` come cheapest first (3D-SIS: more views cost more; RevealNet: the full model last), and
+    start in reverse order, so the longest runs do not finish last. Each run resumes from its checkpoint when
+    ``resume`` (else starts afresh, ``--force``) and logs to ``models/<model>_<variant>_train.log``.
+    """
+    common = ["--preset", recipe, "--data-dir", str(data_dir), "--out", str(models),
+              "--resume" if resume else "--force", "--no-progress"]
+    jobs = [(v, [model, "--variant", v, *common], models / f"{model}_{v}_train.log") for v in reversed(variants)]
+    _train_in_parallel(jobs, models, model)
 
 
 def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
@@ -224,6 +231,15 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
                                            "parallel": PARALLEL_TRAININGS}],
                       [models / f"revealnet_{v}.pt" for v in reveal_variants],
                       lambda resume: _train_variants("revealnet", data_dir, models, recipe, reveal_variants, resume)))
+
+    def train_completion_step(resume: bool):
+        common = ["--preset", recipe, "--data-dir", str(data_dir), "--out", str(models),
+                  "--resume" if resume else "--force", "--no-progress"]
+        _train_in_parallel([(n, ["completion", "--network", n, *common], models / f"{n}_completion_train.log")
+                            for n in ("scene", "shape")], models, "completion")
+
+    steps.append(Step("train completion", [{"recipe": recipe, "networks": ["scene", "shape"]}],
+                      [models / "scene_completion.pt", models / "shape_completion.pt"], train_completion_step))
 
     def eval_revealnet_step(resume: bool):
         from .train.revealnet import evaluate_revealnet_variants
