@@ -206,3 +206,14 @@ def test_lesson_data_dir_falls_back_to_the_sample_with_a_note(tmp_path, monkeypa
     (tmp_path / "missing" / datasets_mod.DATASET_FILE).write_text("{}")
     assert datasets_mod.lesson_data_dir(sample_dir=sample) == tmp_path / "missing"
     assert datasets_mod.lesson_data_dir("~/elsewhere", quick=True).name == "elsewhere"
+
+
+def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_path):
+    steps = rep._model_steps(tmp_path, True, tmp_path / "data")
+    assert [s.name for s in steps] == ["train enet", "train sis", "eval sis", "train revealnet", "train completion",
+                                       "eval revealnet"]
+    outputs = {s.name: {p.name for p in s.outputs} for s in steps}
+    assert outputs["train revealnet"] == {f"revealnet_{v}.pt" for v in ("revealnet", "no-color", "no-proxy", "no-compl")}
+    assert outputs["train completion"] == {"scene_completion.pt", "shape_completion.pt"}
+    assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_tables.md"}
+    assert rep._result_parameters(tmp_path, tmp_path / "data")["REVEALNET_RESULTS_DIR"].endswith("revealnet")
