@@ -297,8 +297,8 @@ def load_enet(path, device="cpu") -> ENetEncoder:
         weights do not fit the configuration it names.
     """
     if not Path(path).exists():
-        raise CheckpointError(f"{Path(path).name}: no trained 2D encoder at {path}; train it with "
-                              f"`python -m priors3d train enet --data-dir DATA --out {Path(path).parent}`")
+        raise CheckpointError(f"{Path(path).name}: checkpoint not found (no trained 2D encoder at {path}); train it "
+                              f"with `python -m priors3d train enet --data-dir DATA --out {Path(path).parent}`")
     state = load_checkpoint(path, map_location=device, kind=CHECKPOINT_KIND)
     config = state["config"]
     if not isinstance(config.get("model"), dict):
