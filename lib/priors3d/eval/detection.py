@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from ..classes import THING_NAMES, semantic_id
 from ..data.datasets import DetectionSample, detection_sample
 from ..data.scan import Scan
-from .instances import Instances, evaluate_instances
+from .instances import Instances, evaluate_instances, mask_iou
 
 __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
            "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table"]
@@ -188,20 +188,20 @@ def ap_by_completeness(instances, completeness, edges=COMPLETENESS_BINS, thresho
         raise ValueError(f"edges={edges} must increase from 0.0 to 1.0")
     if len(completeness) != len(instances):
         raise ValueError(f"completeness has {len(completeness)} entries; expected one per scan ({len(instances)})")
+    scans = []  # per scan: its instances, completeness and same-class matches above the threshold (once)
+    for (_, pred, gt), frac in zip(instances, completeness):
+        frac = np.asarray(frac, dtype=np.float64)
+        if frac.shape != (len(gt),):
+            raise ValueError(f"completeness of a scan has shape {frac.shape}; expected ({len(gt)},)")
+        matches = (mask_iou(pred, gt) > threshold) & (pred.classes[:, None] == gt.classes[None, :])
+        scans.append((pred, gt, frac, matches))
     rows = []
     for b, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
         preds, gts, count = [], [], 0
-        for (_, pred, gt), frac in zip(instances, completeness):
-            frac = np.asarray(frac, dtype=np.float64)
-            if frac.shape != (len(gt),):
-                raise ValueError(f"completeness of a scan has shape {frac.shape}; expected ({len(gt)},)")
+        for pred, gt, frac, matches in scans:
             inside = (frac > lo) & (frac <= hi) | ((frac == lo) & (b == 0))
             count += int(inside.sum())
-            inter = pred.masks.astype(np.float32) @ gt.masks.astype(np.float32).T
-            union = pred.sizes[:, None] + gt.sizes[None, :] - inter
-            iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-            same = pred.classes[:, None] == gt.classes[None, :]
-            other_bin = ((iou > threshold) & same & ~inside[None, :]).any(axis=1)
+            other_bin = (matches & ~inside[None, :]).any(axis=1)
             keep = ~other_bin
             preds.append(Instances(pred.classes[keep], pred.masks[keep], None if pred.boxes is None else pred.boxes[keep],
                                    pred.scores[keep]))

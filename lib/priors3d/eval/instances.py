@@ -68,6 +68,7 @@ __all__ = [
     "match_instances",
     "match_predictions",
     "evaluate_instances",
+    "mask_iou",
     "default_class_names",
     "SCANNET_BENCHMARK_CLASS_IDS",
     "SCANNET_BENCHMARK_CLASS_NAMES",
@@ -437,6 +438,12 @@ def _scan_overlaps(pred: Instances, gt: Instances, kind: str, void):
     iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
     void_inter = np.zeros(len(pred)) if void is None else (pm @ void.astype(dtype)).astype(np.float64)
     return iou, inter, psize, gsize, void_inter
+
+
+def mask_iou(pred: Instances, gt: Instances) -> np.ndarray:
+    """(P, G) float64 mask IoU (Eq. 2.1) of every prediction with every GT instance of one scan, as the
+    evaluation matches them (0 where both masks are empty)."""
+    return _scan_overlaps(pred, gt, "mask", None)[0]
 
 
 def _check_void(void, preds, gts):

@@ -249,10 +249,9 @@ class RevealNet(ColorDetector):
         """Completion logits of each box's class channel over its window (:func:`~priors3d.nn.mask.box_logits`
         on F5 (C, X, Y, Z) with ``completion_context``); windows of one voxel give an empty tensor
         (InstanceNorm needs more than one value)."""
-        shape = f5.shape[1:]
-        sizes = [np.prod([h - l for l, h in zip(*box_window(b, shape))]) for b in boxes]
-        solid = [r for r, n in enumerate(sizes) if n > 1]
-        out = [(box_window(b, shape)[0], f5.new_zeros((0, 0, 0))) for b in boxes]
+        windows = [box_window(b, f5.shape[1:]) for b in boxes]
+        solid = [r for r, (lo, hi) in enumerate(windows) if np.prod([h - l for l, h in zip(lo, hi)]) > 1]
+        out = [(lo, f5.new_zeros((0, 0, 0))) for lo, _ in windows]
         if solid:
             rows = torch.tensor(solid, dtype=torch.long)
             for r, result in zip(solid, box_logits(self.completion, (f5,), boxes[rows], classes[rows],

@@ -145,13 +145,15 @@ def train_revealnet(data_dir, out_dir, *, variant: str = "revealnet", recipe: Re
     voxel_size = float(scans[0].grid.voxel_size)
     small, large = anchors_from_amodal_boxes(amodal_box_sizes(scans), voxel_size, seed=seed)
     config = RevealNetConfig(anchors_small=small, anchors_large=large, voxel_size=voxel_size, **changes)
-    if config.use_color:
+    torch.manual_seed(seed)  # before the encoder is built: its initialisation draws from the seeded generator
+    encoder = None
+    if config.use_color:  # loaded once: it sets the colour channels and is the model's encoder
         if enet_path is None:
             raise ValueError(f"variant {variant!r} uses colour: pass enet_path (train it with "
                              f"`python -m priors3d train enet`)")
-        config = dataclasses.replace(config, color_channels=load_enet(enet_path).feature_channels)
-    torch.manual_seed(seed)
-    model = build_model(config, enet_path, device)
+        encoder = load_enet(enet_path, device=device)
+        config = dataclasses.replace(config, color_channels=encoder.feature_channels)
+    model = RevealNet(config, encoder).to(device)
     run_config = {"model": config.to_dict(), "recipe": recipe.to_dict(), "variant": variant, "seed": seed,
                   "train_scans": [s.name for s in scans]}
     views = recipe.num_views if config.use_color else 0
