@@ -52,6 +52,7 @@ __all__ = [
     "GEOMETRY_CHANNELS",
     "DetectionSample",
     "padded_shape",
+    "pad_geometry",
     "split_paths",
     "load_split",
     "geometry_input",
@@ -150,6 +151,14 @@ def geometry_input(scan: Scan) -> torch.Tensor:
     return torch.from_numpy(np.stack([tsdf, observed.astype(np.float32)]))
 
 
+def pad_geometry(geometry: torch.Tensor, shape) -> torch.Tensor:
+    """(C, X', Y', Z') :func:`geometry_input`-style channels grown to ``shape`` at the high end of each axis with
+    unobserved voxels: -1 in channel 0 (the TSDF), 0 in the others (the observed flag and any extra channel)."""
+    own = tuple(geometry.shape[1:])
+    pad = [0, shape[2] - own[2], 0, shape[1] - own[1], 0, shape[0] - own[0]]
+    return torch.cat([F.pad(geometry[:1], pad, value=-1.0), F.pad(geometry[1:], pad, value=0.0)])
+
+
 def padded_shape(shape, multiple: int) -> tuple:
     """``shape`` with each size rounded up to a multiple of ``multiple`` (what a network of that stride reads)."""
     return tuple(int(-(-int(d) // int(multiple)) * int(multiple)) for d in shape)
@@ -213,7 +222,7 @@ class DetectionSample:
         if shape == own:
             return self
         pad = [0, shape[2] - own[2], 0, shape[1] - own[1], 0, shape[0] - own[0]]
-        geometry = torch.cat([F.pad(self.geometry[:1], pad, value=-1.0), F.pad(self.geometry[1:], pad, value=0.0)])
+        geometry = pad_geometry(self.geometry, shape)
         grid = VoxelGrid(self.grid.origin, self.grid.voxel_size, shape)
         complete = None if self.complete is None else F.pad(self.complete, pad)
         return dataclasses.replace(self, grid=grid, geometry=geometry, instance=F.pad(self.instance, pad),

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample, padded_shape
+from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample, pad_geometry, padded_shape
 from ..nn.blocks import Bottleneck3d, norm3d
 from ..nn.mask import box_window
 from .revealnet import Completions, RevealNetBackbone, RevealNetConfig, proxy_target
@@ -64,9 +64,7 @@ class SceneCompletionNet(nn.Module):
     def occupancy(self, geometry) -> torch.Tensor:
         """(X, Y, Z) probability of complete object geometry for one scan's geometry (2, X, Y, Z) of any size."""
         shape = tuple(geometry.shape[1:])
-        padded = padded_shape(shape, self.backbone.stride)
-        pad = [0, padded[2] - shape[2], 0, padded[1] - shape[1], 0, padded[0] - shape[0]]
-        x = torch.cat([nn.functional.pad(geometry[:1], pad, value=-1.0), nn.functional.pad(geometry[1:], pad)])
+        x = pad_geometry(geometry, padded_shape(shape, self.backbone.stride))
         was_training = self.training
         self.eval()
         try:
@@ -156,10 +154,7 @@ def object_crop(geometry, observed_mask, box, margin: int, multiple: int = Shape
     window = tuple(slice(a, b) for a, b in zip(lo, hi))
     part = torch.cat([geometry[(slice(None),) + window], observed_mask[window][None].float()])
     size = tuple(b - a for a, b in zip(lo, hi))
-    target = padded_shape(size, multiple)
-    pad = [0, target[2] - size[2], 0, target[1] - size[1], 0, target[0] - size[0]]
-    crop = torch.cat([nn.functional.pad(part[:1], pad, value=-1.0), nn.functional.pad(part[1:], pad)])
-    return crop, (lo, hi)
+    return pad_geometry(part, padded_shape(size, multiple)), (lo, hi)
 
 
 def completed_sample(sample: DetectionSample, occupancy: torch.Tensor, threshold: float = 0.5) -> DetectionSample:
