@@ -299,20 +299,23 @@ def _eval_sis(args) -> int:
 
 
 def _eval_revealnet(args) -> int:
-    from .train.revealnet import VARIANTS, evaluate_revealnet_variants
+    from .train.revealnet import VARIANTS, claims, claims_table, evaluate_revealnet_variants
 
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
         results = evaluate_revealnet_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
-                                              progress=not args.no_progress, device=_device(args.device))
+                                              progress=not args.no_progress, repeat_seeds=tuple(args.repeat_seeds),
+                                              device=_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for variant, r in results.items():
+    for row, r in results.items():
+        name = row if row in ("3D-SIS", "SC + IS", "IS + SC") else f"RevealNet {row}"
         if r["completion"] is not None:
-            print(r["completion"].format(title=f"RevealNet {variant}: semantic instance completion AP, {args.split} scans"))
-        print(r["box"].format(title=f"RevealNet {variant}: detection AP (amodal boxes)"))
+            print(r["completion"].format(title=f"{name}: semantic instance completion AP, {args.split} scans"))
+        print(r["box"].format(title=f"{name}: detection AP (amodal boxes)"))
         print(f"forward pass: {r['seconds_per_scan']:.2f} s per whole scan\n")
+    print(claims_table(claims(results, [f"revealnet seed {k}" for k in args.repeat_seeds]), args.split))
     print(f"tables: {Path(args.out) / 'revealnet_tables.md'}")
     return 0
 
@@ -475,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     esis.set_defaults(run=_eval_sis)
     erev = eval_sub.add_parser("revealnet", help="RevealNet AP tables on whole scans (Tables 4.1 / 4.3 in miniature)")
     _detector_eval_arguments(erev, "revealnet", "results/revealnet", "the tables and metrics")
+    erev.add_argument("--repeat-seeds", type=int, nargs="*", default=[], metavar="SEED",
+                      help="seeds of repeated runs of the full model (train revealnet --seed SEED), scored as rows "
+                           "and used as the spread against which the goals are checked")
     erev.set_defaults(run=_eval_revealnet)
 
     ev = sub.add_parser("eval-instances", help="instance AP@0.25/0.5 of benchmark-format prediction files")

@@ -31,8 +31,6 @@ functions check ``trimesh.Trimesh.is_watertight`` and raise a ValueError otherwi
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import open3d as o3d
 import torch

@@ -181,17 +181,50 @@ def _train_in_parallel(jobs: list, models: Path, what: str) -> None:
         raise RuntimeError(f"{what} training failed: {'; '.join(failed)}")
 
 
-def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
-    """``python -m priors3d train <model>`` (sis or revealnet) for each variant, two at a time.
+def _train_arguments(data_dir: Path, models: Path, recipe: str, resume: bool) -> list[str]:
+    """The arguments every main-job training shares: recipe, data, output folder, resume or start afresh."""
+    return ["--preset", recipe, "--data-dir", str(data_dir), "--out", str(models),
+            "--resume" if resume else "--force", "--no-progress"]
 
-    ``variants`` come cheapest first (3D-SIS: more views cost more; RevealNet: the full model last), and
-    start in reverse order, so the longest runs do not finish last. Each run resumes from its checkpoint when
-    ``resume`` (else starts afresh, ``--force``) and logs to ``models/<model>_<variant>_train.log``.
+
+def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
+    """``python -m priors3d train <model>`` for each 3D-SIS variant, two at a time.
+
+    ``variants`` come cheapest first (more views cost more) and start in reverse order, so the longest runs
+    do not finish last. Each run resumes from its checkpoint when ``resume`` (else starts afresh, ``--force``)
+    and logs to ``models/<model>_<variant>_train.log``.
     """
-    common = ["--preset", recipe, "--data-dir", str(data_dir), "--out", str(models),
-              "--resume" if resume else "--force", "--no-progress"]
+    common = _train_arguments(data_dir, models, recipe, resume)
     jobs = [(v, [model, "--variant", v, *common], models / f"{model}_{v}_train.log") for v in reversed(variants)]
     _train_in_parallel(jobs, models, model)
+
+
+#: The main job's trainings of Chapter 4's rows as (RevealNet variant, seed) or (baseline network, None),
+#: longest first so that the two workers finish together (step times relative to the full model's, one
+#: thread: no-proxy 1.0, no-color 0.78, no-compl 0.63; the baseline networks are shorter). The full model
+#: runs with a second seed: the spread of its seeds is what each goal's gap is compared with.
+REVEALNET_JOBS = (("revealnet", 0), ("no-proxy", 0), ("revealnet", 1), ("no-color", 0), ("no-compl", 0),
+                  ("scene", None), ("shape", None))
+
+#: Seeds of the repeated runs of the full model in :data:`REVEALNET_JOBS`.
+REVEALNET_REPEAT_SEEDS = tuple(seed for name, seed in REVEALNET_JOBS if name == "revealnet" and seed)
+
+
+def _train_revealnet_rows(data_dir: Path, models: Path, recipe: str, resume: bool) -> None:
+    """Every training of Chapter 4's rows, two at a time: the RevealNet variants, the repeated seeds of the
+    full model (:data:`REVEALNET_REPEAT_SEEDS`) and the two decoupled baselines' networks (``train
+    completion``), in the order of :data:`REVEALNET_JOBS`; logs ``models/<checkpoint name>_train.log``."""
+    from .train.revealnet import checkpoint_path
+
+    common = _train_arguments(data_dir, models, recipe, resume)
+    jobs = []
+    for name, seed in REVEALNET_JOBS:
+        if seed is None:  # a baseline network
+            jobs.append((name, ["completion", "--network", name, *common], models / f"{name}_completion_train.log"))
+        else:
+            log = models / f"{checkpoint_path(models, name, seed).stem}_train.log"
+            jobs.append((f"{name} seed {seed}", ["revealnet", "--variant", name, "--seed", str(seed), *common], log))
+    _train_in_parallel(jobs, models, "RevealNet rows")
 
 
 def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
@@ -224,29 +257,25 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
     steps.append(Step("eval sis", [{"recipe": recipe}], [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"],
                       eval_step))
 
+    from .train.completion import checkpoint_path as completion_checkpoint
     from .train.revealnet import VARIANTS as REVEALNET_VARIANTS
+    from .train.revealnet import checkpoint_path as revealnet_checkpoint
 
-    reveal_variants = tuple(reversed(REVEALNET_VARIANTS))  # cheapest first: no-compl ... revealnet
-    steps.append(Step("train revealnet", [{"recipe": recipe, "variants": reveal_variants,
+    runs = [(name, seed) for name, seed in REVEALNET_JOBS if seed is not None]
+    networks = [name for name, seed in REVEALNET_JOBS if seed is None]
+    steps.append(Step("train revealnet", [{"recipe": recipe, "jobs": [list(j) for j in REVEALNET_JOBS],
                                            "parallel": PARALLEL_TRAININGS}],
-                      [models / f"revealnet_{v}.pt" for v in reveal_variants],
-                      lambda resume: _train_variants("revealnet", data_dir, models, recipe, reveal_variants, resume)))
-
-    def train_completion_step(resume: bool):
-        common = ["--preset", recipe, "--data-dir", str(data_dir), "--out", str(models),
-                  "--resume" if resume else "--force", "--no-progress"]
-        _train_in_parallel([(n, ["completion", "--network", n, *common], models / f"{n}_completion_train.log")
-                            for n in ("scene", "shape")], models, "completion")
-
-    steps.append(Step("train completion", [{"recipe": recipe, "networks": ["scene", "shape"]}],
-                      [models / "scene_completion.pt", models / "shape_completion.pt"], train_completion_step))
+                      [revealnet_checkpoint(models, v, s) for v, s in runs]
+                      + [completion_checkpoint(models, n) for n in networks],
+                      lambda resume: _train_revealnet_rows(data_dir, models, recipe, resume)))
 
     def eval_revealnet_step(resume: bool):
         from .train.revealnet import evaluate_revealnet_variants
 
-        evaluate_revealnet_variants(data_dir, models, revealnet_out, tuple(REVEALNET_VARIANTS), progress=False)
+        evaluate_revealnet_variants(data_dir, models, revealnet_out, tuple(REVEALNET_VARIANTS), progress=False,
+                                    repeat_seeds=REVEALNET_REPEAT_SEEDS)
 
-    steps.append(Step("eval revealnet", [{"recipe": recipe}],
+    steps.append(Step("eval revealnet", [{"recipe": recipe, "repeat_seeds": list(REVEALNET_REPEAT_SEEDS)}],
                       [revealnet_out / "revealnet_metrics.json", revealnet_out / "revealnet_tables.md"],
                       eval_revealnet_step))
     return steps

@@ -10,7 +10,7 @@ import torch
 from priors3d.data.datasets import detection_sample, load_split
 from priors3d.data.prepare import make_chunk
 from priors3d.models.completion import (InstancesThenShapes, SceneCompletionNet, SceneThenInstances,
-                                        ShapeCompletionNet, completed_sample, object_crop)
+                                        ShapeCompletionNet, completed_sample)
 from priors3d.models.revealnet import RevealNetConfig
 from priors3d.models.sis import Detections
 from priors3d.nn.mask import box_window

@@ -13,7 +13,7 @@ from priors3d.data.prepare import make_chunk
 from priors3d.eval.detection import evaluate_completion
 from priors3d.models.revealnet import (Completions, RevealNet, RevealNetBackbone, RevealNetConfig,
                                        anchors_from_amodal_boxes, proxy_target)
-from priors3d.nn.blocks import Bottleneck3d
+from priors3d.nn.blocks import MAX_IMPLICIT_PADDING, Bottleneck3d, PaddedConv3d, conv3d
 from priors3d.nn.mask import CompletionHead, box_logits, box_window, mask_targets
 from priors3d.train import revealnet as rn_train
 from priors3d.train.checkpoint import CheckpointError
@@ -69,6 +69,19 @@ def test_completion_head_follows_table_4_11():
     assert convs[-1].out_channels == 8 and head.radius == 4 + 3 + 2 + 1
     x = torch.randn(1, 6, 7, 5, 6)
     assert head(x).shape == (1, 8, 7, 5, 6)  # every convolution keeps the resolution
+
+
+@pytest.mark.parametrize("kernel", [3, 7, 9, 11])
+def test_wide_kernels_pad_their_input_first_with_the_values_of_a_padded_convolution(kernel):
+    torch.manual_seed(0)
+    conv = conv3d(5, 3, kernel)
+    assert isinstance(conv, PaddedConv3d) == (kernel // 2 > MAX_IMPLICIT_PADDING)
+    reference = nn.Conv3d(5, 3, kernel, padding=kernel // 2)
+    reference.load_state_dict(conv.state_dict())  # the same parameters under the same names
+    x = torch.randn(2, 5, 6, 9, 4, dtype=torch.float64)
+    conv, reference = conv.double(), reference.double()
+    assert conv(x).shape == (2, 3, 6, 9, 4)  # 'same' padding: the resolution is kept
+    torch.testing.assert_close(conv(x), reference(x))
 
 
 def test_box_crops_with_full_context_equal_a_whole_volume_pass():
@@ -331,3 +344,36 @@ def test_completion_ap_split_by_completeness(scans):
     assert rows[0]["map"] == 0.0 and rows[1]["map"] == pytest.approx(1.0)  # no false positives leak across bins
     with pytest.raises(ValueError, match="edges"):
         ap_by_completeness(partial["instances"], partial["completeness"], (0.2, 1.0))
+
+
+class _MeanAP:
+    """The two fields of an AP table that :func:`rn_train.claims` reads."""
+
+    def __init__(self, map50):
+        self.thresholds, self.mean = (0.25, 0.5), np.array([np.nan, map50])
+
+
+def test_goals_are_checked_against_the_spread_of_the_full_models_seeds():
+    def row(completion, box):
+        return {"completion": None if completion is None else _MeanAP(completion), "box": _MeanAP(box)}
+
+    results = {"revealnet": row(0.40, 0.60), "revealnet seed 1": row(0.36, 0.58), "no-proxy": row(0.38, 0.55),
+               "no-color": row(0.20, 0.50), "no-compl": row(None, 0.61), "3D-SIS": row(0.10, 0.45)}
+    checked = {c["claim"]: c for c in rn_train.claims(results, ["revealnet seed 1"])}
+    assert "completion above SC + IS" not in checked  # rows that were not evaluated are skipped
+    assert checked["completion mAP@0.5 >= 0.35"]["verdict"] == "holds"
+    assert checked["proxy loss helps completion"]["spread"] == pytest.approx(0.04)
+    assert checked["proxy loss helps completion"]["verdict"] == "holds, within the seed spread"  # gap 0.02
+    assert checked["colour helps completion"]["verdict"] == "holds, beyond the seed spread"  # gap 0.20
+    assert checked["detection above no compl"]["verdict"] == "does not hold, within the seed spread"  # -0.01 against 0.02
+    assert checked["detection above 3D-SIS"]["gap"] == pytest.approx(0.15)
+    no_repeats = rn_train.claims(results, [])
+    assert all(c["spread"] is None for c in no_repeats)
+    assert {c["verdict"] for c in no_repeats} <= {"holds", "does not hold"}
+    table = rn_train.claims_table(no_repeats, "test")
+    assert table.count("\n| ") == len(no_repeats) + 1 and "| colour helps completion | 40.0 | no-color 20.0 |" in table
+
+
+def test_repeats_of_a_variant_sit_beside_it():
+    assert rn_train.checkpoint_path("m", "revealnet").name == "revealnet_revealnet.pt"
+    assert rn_train.checkpoint_path("m", "revealnet", seed=1).name == "revealnet_revealnet_seed1.pt"

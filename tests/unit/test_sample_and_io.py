@@ -14,7 +14,7 @@ from priors3d.synth.sample import make_demo_frames
 from priors3d.data.scan import load_scan
 from priors3d.eval import point_to_mesh_distance
 from priors3d.fusion import TSDFVolume
-from priors3d.io import atomic_write_bytes, read_json, save_npz, sha256_file
+from priors3d.io import atomic_write_bytes, read_json, save_npz
 from priors3d.synth.dataset import generate_dataset
 from priors3d.synth.demo import demo_grid, demo_room
 
@@ -208,12 +208,23 @@ def test_lesson_data_dir_falls_back_to_the_sample_with_a_note(tmp_path, monkeypa
     assert datasets_mod.lesson_data_dir("~/elsewhere", quick=True).name == "elsewhere"
 
 
-def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_path):
+def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_path, monkeypatch):
+    from priors3d.train.completion import NETWORKS
+    from priors3d.train.revealnet import VARIANTS
+
     steps = rep._model_steps(tmp_path, True, tmp_path / "data")
-    assert [s.name for s in steps] == ["train enet", "train sis", "eval sis", "train revealnet", "train completion",
-                                       "eval revealnet"]
+    assert [s.name for s in steps] == ["train enet", "train sis", "eval sis", "train revealnet", "eval revealnet"]
     outputs = {s.name: {p.name for p in s.outputs} for s in steps}
-    assert outputs["train revealnet"] == {f"revealnet_{v}.pt" for v in ("revealnet", "no-color", "no-proxy", "no-compl")}
-    assert outputs["train completion"] == {"scene_completion.pt", "shape_completion.pt"}
+    assert outputs["train revealnet"] == ({f"revealnet_{v}.pt" for v in VARIANTS} | {"revealnet_revealnet_seed1.pt"}
+                                          | {"scene_completion.pt", "shape_completion.pt"})
+    assert rep.REVEALNET_REPEAT_SEEDS == (1,)
+    assert {n for n, seed in rep.REVEALNET_JOBS if seed is None} == set(NETWORKS)
+    started = []  # the trainings the step starts, in order, with their arguments
+    monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what: started.extend(jobs))
+    steps[3].run(False)
+    assert [name for name, _, _ in started][:3] == ["revealnet seed 0", "no-proxy seed 0", "revealnet seed 1"]
+    repeat = dict((name, args) for name, args, _ in started)["revealnet seed 1"]
+    assert repeat[:5] == ["revealnet", "--variant", "revealnet", "--seed", "1"] and "--force" in repeat
+    assert {args[0] for _, args, _ in started} == {"revealnet", "completion"} and len(started) == len(VARIANTS) + 3
     assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_tables.md"}
     assert rep._result_parameters(tmp_path, tmp_path / "data")["REVEALNET_RESULTS_DIR"].endswith("revealnet")

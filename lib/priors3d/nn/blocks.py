@@ -10,9 +10,10 @@ shift), which does not depend on the batch.
 
 from __future__ import annotations
 
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["NORMS", "norm3d", "conv3d", "conv_relu", "Bottleneck3d", "receptive_radius"]
+__all__ = ["NORMS", "norm3d", "conv3d", "PaddedConv3d", "conv_relu", "Bottleneck3d", "receptive_radius"]
 
 #: Normalisations of the blocks: none, BatchNorm3d, InstanceNorm3d (affine).
 NORMS = (None, "batch", "instance")
@@ -29,9 +30,33 @@ def norm3d(norm: str | None, channels: int) -> list[nn.Module]:
     return []
 
 
+#: Largest 'same' padding left to the convolution itself; wider kernels pad their input first (PaddedConv3d).
+MAX_IMPLICIT_PADDING = 3
+
+
+class PaddedConv3d(nn.Conv3d):
+    """A 3D convolution that zero-pads its input by ``same_padding`` on every side itself, then convolves
+    without padding: the same values as ``nn.Conv3d(..., padding=same_padding)`` (to float rounding).
+
+    Why: on the CPU, oneDNN has no fast kernel for a 3D convolution padded by more than 3 (the 9 x 9 x 9
+    layer of RevealNet's completion head fell back to its reference loop: 1.0 s for a 16-channel 24^3
+    crop, against 0.07 s with the input padded first, one thread, forward pass).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: int, same_padding: int, stride: int = 1):
+        super().__init__(in_channels, out_channels, kernel, stride=stride, padding=0)
+        self.same_padding = int(same_padding)
+
+    def forward(self, x):
+        return super().forward(F.pad(x, (self.same_padding,) * 6))
+
+
 def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Conv3d:
-    """A 3D convolution with 'same' padding for odd kernels (none for even kernels, which downsample)."""
+    """A 3D convolution with 'same' padding for odd kernels (none for even kernels, which downsample);
+    a :class:`PaddedConv3d` when that padding exceeds :data:`MAX_IMPLICIT_PADDING`."""
     padding = kernel // 2 if kernel % 2 == 1 else 0
+    if padding > MAX_IMPLICIT_PADDING:
+        return PaddedConv3d(in_channels, out_channels, kernel, padding, stride=stride)
     return nn.Conv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
 
 

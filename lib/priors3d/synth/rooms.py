@@ -65,7 +65,6 @@ per room); if the room still falls short of N objects the whole room is drawn ag
 from __future__ import annotations
 
 import json
-import math
 import numbers
 from dataclasses import dataclass, field, replace
 

@@ -14,7 +14,6 @@ other trainers.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,10 +24,10 @@ from ..data.datasets import ChunkDataset, DetectionSample, detection_sample, loa
 from ..models.completion import (InstancesThenShapes, ObjectCrop, SceneCompletionNet, SceneThenInstances,
                                  ShapeCompletionConfig, ShapeCompletionNet, object_crop)
 from ..models.revealnet import RevealNetConfig
-from ..validation import check_fraction, check_int
+from ..validation import check_fraction
 from .checkpoint import load_checkpoint
-from .detector import train_on_chunks
-from .loop import ConstantThenDecay, Stage, check_checkpoint_free, write_training_summary
+from .detector import Recipe, train_on_chunks
+from .loop import check_checkpoint_free, write_training_summary
 
 __all__ = ["NETWORKS", "CompletionRecipe", "RECIPES", "ObjectCropDataset", "checkpoint_path", "train_completion",
            "load_scene_completion", "load_shape_completion", "decoupled_baselines"]
@@ -38,35 +37,18 @@ NETWORKS = {"scene": ("scene_completion", "scene_completion.pt"), "shape": ("sha
 
 
 @dataclass(frozen=True)
-class CompletionRecipe:
-    """Steps, Adam learning rate (the last ``lr_decay_steps`` at ``lr / 10``) and batch of a baseline network."""
+class CompletionRecipe(Recipe):
+    """Steps (one stage), Adam learning rate and batch of a baseline network
+    (:class:`~priors3d.train.detector.Recipe`); ``jitter``: the shape network's random shift of its object
+    crops, as a fraction of the box size."""
 
     steps: tuple = (300,)
-    optimizer: str = "adam"
-    lr: float = 1e-3
     lr_decay_steps: int = 50
-    momentum: float = 0.9
-    weight_decay: float = 0.0
-    batch_size: int = 2
     jitter: float = 0.15
-    checkpoint_every: int = 50
 
     def __post_init__(self):
-        if len(self.steps) != 1:
-            raise ValueError(f"steps={list(self.steps)}: a baseline network trains in one stage; give one length")
-        check_int("steps", self.steps[0], 1)
-        check_int("lr_decay_steps", self.lr_decay_steps, 0)
-        check_int("batch_size", self.batch_size, 1)
+        super().__post_init__()
         check_fraction("jitter", self.jitter)
-
-    def schedule(self) -> ConstantThenDecay:
-        return ConstantThenDecay(self.lr, int(self.steps[0]), self.lr_decay_steps)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d.pop("checkpoint_every")
-        d["steps"] = list(self.steps)
-        return d
 
 
 #: network -> preset -> recipe (the shape network reads 8 objects per step).
@@ -151,7 +133,7 @@ def train_completion(data_dir, out_dir, *, network: str, recipe: CompletionRecip
         dataset = ObjectCropDataset(scans, config.margin, recipe.jitter, seed)
     run_config = {"model": config.to_dict(), "recipe": recipe.to_dict(), "network": network, "seed": seed,
                   "train_scans": [s.name for s in scans]}
-    run = train_on_chunks(model, dataset, recipe, stages=[Stage(network, recipe.steps[0])], seed=seed, device=device,
+    run = train_on_chunks(model, dataset, recipe, stages=recipe.stages((network,)), seed=seed, device=device,
                           kind=kind, config=run_config, checkpoint=path, resume=resume, overwrite=overwrite,
                           progress=progress, desc=f"train {network} completion")
     return write_training_summary(run, out / f"{kind}_train.json", network=network, steps=int(recipe.steps[0]),

@@ -1,5 +1,6 @@
-"""What the detectors' trainers share (3D-SIS and RevealNet): the optimiser of a recipe, and training on a
-stream of random chunks with :func:`priors3d.train.loop.run_training`.
+"""What the trainers of chunk-fed 3D networks share (3D-SIS, RevealNet and the completion baselines): their
+recipe, a freshly seeded detector with its colour encoder, the recipe's optimiser, and training on a stream
+of random chunks with :func:`priors3d.train.loop.run_training`.
 
 Step ``t`` reads items ``t * B .. t * B + B - 1`` of the chunk stream (:func:`~priors3d.train.loop.dataset_item`)
 and samples anchors, RoIs and masks with a generator seeded by ``(seed, t)``, so a resumed run equals an
@@ -8,14 +9,81 @@ uninterrupted one.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar
+
 import torch
 
-from .loop import TrainingResult, dataset_item, run_training
+from ..validation import check_int
+from .enet import load_enet
+from .loop import ConstantThenDecay, Stage, TrainingResult, dataset_item, run_training, stages_from_steps
 
-__all__ = ["OPTIMIZERS", "make_optimizer", "train_on_chunks"]
+__all__ = ["OPTIMIZERS", "Recipe", "new_detector", "make_optimizer", "train_on_chunks"]
 
 #: Optimisers a recipe may name.
 OPTIMIZERS = ("sgd", "adam")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Steps per stage, optimiser, learning rate and batch of a training run; saved with its checkpoints.
+
+    A subclass names its stages (``STAGES``) and sets its defaults. The last ``lr_decay_steps`` steps train
+    at ``lr / 10`` (the dissertation divides its rate by 10 every 100k steps; rescaled here).
+    ``checkpoint_every`` is how often the run is saved, not part of what it computes.
+    """
+
+    STAGES: ClassVar[tuple] = ("train",)
+
+    steps: tuple = (300,)
+    optimizer: str = "adam"
+    lr: float = 1e-3
+    lr_decay_steps: int = 100
+    momentum: float = 0.9
+    weight_decay: float = 0.0
+    batch_size: int = 2
+    checkpoint_every: int = 50
+
+    def __post_init__(self):
+        stages_from_steps(self.STAGES, self.steps)  # one positive length per stage
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer={self.optimizer!r}; expected one of {OPTIMIZERS}")
+        check_int("lr_decay_steps", self.lr_decay_steps, 0)
+        check_int("batch_size", self.batch_size, 1)
+        check_int("checkpoint_every", self.checkpoint_every, 1)
+
+    def stages(self, names=None) -> list[Stage]:
+        """The run's stages: ``names`` (default ``STAGES``) with the recipe's step counts."""
+        return stages_from_steps(self.STAGES if names is None else names, self.steps)
+
+    def schedule(self) -> ConstantThenDecay:
+        """Learning rate per step (0-based): ``lr``, and ``lr / 10`` for the last ``lr_decay_steps``."""
+        return ConstantThenDecay(self.lr, int(sum(self.steps)), self.lr_decay_steps)
+
+    def to_dict(self) -> dict:
+        """Every field but ``checkpoint_every``, JSON types only (as the run's configuration)."""
+        d = dataclasses.asdict(self)
+        d.pop("checkpoint_every")
+        d["steps"] = list(self.steps)
+        return d
+
+
+def new_detector(model_class, config, enet_path, *, seed: int, device, what: str):
+    """A freshly initialised ``model_class(config, encoder)`` on ``device`` and its config.
+
+    torch is seeded with ``seed`` first, so the weights depend on it alone. When ``config.use_color`` the
+    trained 2D encoder at ``enet_path`` is loaded once: it is the model's frozen encoder and sets
+    ``config.color_channels``. ``what`` names the model in the error for a missing ``enet_path``.
+    """
+    torch.manual_seed(seed)  # before the encoder is built: its initialisation draws from the seeded generator
+    encoder = None
+    if config.use_color:
+        if enet_path is None:
+            raise ValueError(f"{what} uses colour: pass enet_path (train it with `python -m priors3d train enet`)")
+        encoder = load_enet(enet_path, device=device)
+        config = dataclasses.replace(config, color_channels=encoder.feature_channels)
+    return model_class(config, encoder).to(device), config
 
 
 def make_optimizer(model: torch.nn.Module, recipe) -> torch.optim.Optimizer:
@@ -29,7 +97,7 @@ def make_optimizer(model: torch.nn.Module, recipe) -> torch.optim.Optimizer:
     raise ValueError(f"optimizer={recipe.optimizer!r}; expected one of {OPTIMIZERS}")
 
 
-def train_on_chunks(model, dataset, recipe, *, stages, seed: int, device, kind: str, config: dict, checkpoint,
+def train_on_chunks(model, dataset, recipe: Recipe, *, stages, seed: int, device, kind: str, config: dict, checkpoint,
                     resume: bool, overwrite: bool, progress: bool, desc: str) -> TrainingResult:
     """Train a detector (``model.losses(samples, stage, generator=...)``) on ``recipe.batch_size`` chunks of
     ``dataset`` per step, with the recipe's optimiser, schedule (``recipe.schedule()``) and

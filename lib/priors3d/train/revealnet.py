@@ -16,12 +16,11 @@ resumed run equals an uninterrupted one.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
-import torch
 
 from ..data.datasets import ChunkDataset, load_split
 from ..data.prepare import MAX_CHUNK_FRAMES
@@ -33,14 +32,14 @@ from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_
 from ..validation import check_int
 from .checkpoint import load_checkpoint
 from .completion import decoupled_baselines
-from .enet import encoder_for, load_enet
-from .detector import train_on_chunks
-from .loop import ConstantThenDecay, check_checkpoint_free, stages_from_steps, write_training_summary
+from .detector import Recipe, new_detector, train_on_chunks
+from .enet import encoder_for
+from .loop import check_checkpoint_free, write_training_summary
 from .sis import checkpoint_path as sis_checkpoint_path
 from .sis import load_sis
 
 __all__ = ["VARIANTS", "RECIPES", "RevealNetRecipe", "CHECKPOINT_KIND", "amodal_box_sizes", "build_model",
-           "train_revealnet", "load_revealnet", "checkpoint_path", "evaluate_revealnet_variants"]
+           "train_revealnet", "load_revealnet", "checkpoint_path", "evaluate_revealnet_variants", "CLAIMS", "claims", "claims_table"]
 
 #: The kind recorded in RevealNet checkpoints (:mod:`priors3d.train.checkpoint`).
 CHECKPOINT_KIND = "revealnet"
@@ -58,45 +57,28 @@ VARIANTS = {
 
 
 @dataclass(frozen=True)
-class RevealNetRecipe:
-    """Steps, optimiser and learning rate of a RevealNet run (one joint stage).
+class RevealNetRecipe(Recipe):
+    """Steps, optimiser and learning rate of a RevealNet run, one joint stage
+    (:class:`~priors3d.train.detector.Recipe`; Section 4.5.2 trains 200k steps). ``num_views``: frames per
+    training chunk (Section 4.5.1: <= 5)."""
 
-    The last ``lr_decay_steps`` steps train at ``lr / 10`` (Section 4.5.2 divides by 10 every 100k of 200k
-    steps; rescaled here). ``num_views``: frames per training chunk (Section 4.5.1: <= 5).
-    """
+    STAGES: ClassVar[tuple] = STAGES
 
     steps: tuple = (600,)
-    optimizer: str = "adam"
-    lr: float = 1e-3
-    lr_decay_steps: int = 100
-    momentum: float = 0.9
-    weight_decay: float = 0.0
-    batch_size: int = 2
     num_views: int = MAX_CHUNK_FRAMES
-    checkpoint_every: int = 50
 
     def __post_init__(self):
-        stages_from_steps(STAGES, self.steps)
-        check_int("lr_decay_steps", self.lr_decay_steps, 0)
-        check_int("batch_size", self.batch_size, 1)
+        super().__post_init__()
         check_int("num_views", self.num_views, 0)
-
-    def schedule(self) -> ConstantThenDecay:
-        """Learning rate per step (0-based): ``lr``, and ``lr / 10`` for the last ``lr_decay_steps``."""
-        return ConstantThenDecay(self.lr, int(sum(self.steps)), self.lr_decay_steps)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d.pop("checkpoint_every")
-        d["steps"] = list(self.steps)
-        return d
 
 
 RECIPES = {"compact": RevealNetRecipe(), "quick": RevealNetRecipe(steps=(6,), lr_decay_steps=2, checkpoint_every=3)}
 
 
-def checkpoint_path(out_dir, variant: str) -> Path:
-    return Path(out_dir) / f"revealnet_{variant}.pt"
+def checkpoint_path(out_dir, variant: str, seed: int = 0) -> Path:
+    """``<out>/revealnet_<variant>.pt``; a run with a seed other than 0 (a repeat, to measure the spread
+    between runs) is ``revealnet_<variant>_seed<seed>.pt`` beside it."""
+    return Path(out_dir) / f"revealnet_{variant}{'' if seed == 0 else f'_seed{seed}'}.pt"
 
 
 def _check_variant(variant: str) -> dict:
@@ -132,37 +114,30 @@ def train_revealnet(data_dir, out_dir, *, variant: str = "revealnet", recipe: Re
         overwrite: without ``resume``, replace an existing checkpoint (otherwise refused).
         limit_scans: train on the first N training scans only (tests).
 
-    The summary (also ``<out>/revealnet_<variant>_train.json`` with the per-step ``log``) gives
+    The checkpoint is :func:`checkpoint_path` of ``variant`` and ``seed``. The summary (also that path's
+    ``..._train.json`` with the per-step ``log``) gives
     ``train_seconds`` of this call and ``stage_seconds`` (forward, backward and updates of the whole run).
     """
     changes = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
     out = Path(out_dir)
-    path = checkpoint_path(out, variant)
+    path = checkpoint_path(out, variant, seed)
     check_checkpoint_free(path, resume, overwrite)  # before minutes of loading
     out.mkdir(parents=True, exist_ok=True)
     scans = load_split(data_dir, "train", limit=limit_scans)
     voxel_size = float(scans[0].grid.voxel_size)
     small, large = anchors_from_amodal_boxes(amodal_box_sizes(scans), voxel_size, seed=seed)
     config = RevealNetConfig(anchors_small=small, anchors_large=large, voxel_size=voxel_size, **changes)
-    torch.manual_seed(seed)  # before the encoder is built: its initialisation draws from the seeded generator
-    encoder = None
-    if config.use_color:  # loaded once: it sets the colour channels and is the model's encoder
-        if enet_path is None:
-            raise ValueError(f"variant {variant!r} uses colour: pass enet_path (train it with "
-                             f"`python -m priors3d train enet`)")
-        encoder = load_enet(enet_path, device=device)
-        config = dataclasses.replace(config, color_channels=encoder.feature_channels)
-    model = RevealNet(config, encoder).to(device)
+    model, config = new_detector(RevealNet, config, enet_path, seed=seed, device=device, what=f"variant {variant!r}")
     run_config = {"model": config.to_dict(), "recipe": recipe.to_dict(), "variant": variant, "seed": seed,
                   "train_scans": [s.name for s in scans]}
     views = recipe.num_views if config.use_color else 0
     dataset = ChunkDataset(scans, num_views=views, seed=seed, pad=True, boxes="amodal", complete_masks=True)
 
-    run = train_on_chunks(model, dataset, recipe, stages=stages_from_steps(STAGES, recipe.steps), seed=seed,
+    run = train_on_chunks(model, dataset, recipe, stages=recipe.stages(), seed=seed,
                           device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
                           overwrite=overwrite, progress=progress, desc=f"train RevealNet {variant}")
-    return write_training_summary(run, out / f"revealnet_{variant}_train.json", variant=variant,
+    return write_training_summary(run, path.with_name(f"{path.stem}_train.json"), variant=variant, seed=seed,
                                   steps=int(sum(recipe.steps)), checkpoint=str(path))
 
 
@@ -177,7 +152,7 @@ def load_revealnet(path, enet_path=None, device="cpu") -> RevealNet:
 
 def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
                                 progress: bool = True, sis_variant: str | None = SIS_REFERENCE,
-                                device="cpu", limit_scans: int | None = None) -> dict:
+                                repeat_seeds=(), device="cpu", limit_scans: int | None = None) -> dict:
     """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`)
     and write ``<out_dir>/revealnet_metrics.json`` and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, and the
     completion AP by completeness of Figure 4.5).
@@ -186,6 +161,9 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     row "3D-SIS" when its checkpoint exists (its masks are the observed surface only), with the decoupled
     baselines "SC + IS" and "IS + SC" built on it whose networks ``models_dir`` holds
     (:func:`~priors3d.train.completion.decoupled_baselines`); None: no such rows.
+    ``repeat_seeds``: seeds of further runs of the full model (``train revealnet --seed k``), scored as rows
+    "revealnet seed k"; with them the tables end with the goals of Chapter 4 checked against the spread of
+    the full model's seeds (:func:`claims`).
     ``device``: where the models run (the scores are computed on the CPU). ``limit_scans``: the first N scans of
     the split only (tests).
     """
@@ -198,10 +176,12 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
         results["3D-SIS"] = evaluate_completion(sis, scans, progress=progress, desc=f"evaluate 3D-SIS {sis_variant}")
         for name, baseline in decoupled_baselines(models_dir, sis, device).items():
             results[name] = evaluate_completion(baseline, scans, progress=progress, desc=f"evaluate {name}")
-    for variant in variants:
+    runs = [(v, 0) for v in variants] + [("revealnet", int(k)) for k in repeat_seeds]
+    for variant, seed in runs:
         _check_variant(variant)
-        model = load_revealnet(checkpoint_path(models_dir, variant), enet_path=enet, device=device)
-        results[variant] = evaluate_completion(model, scans, progress=progress, desc=f"evaluate RevealNet {variant}")
+        name = variant if seed == 0 else f"{variant} seed {seed}"
+        model = load_revealnet(checkpoint_path(models_dir, variant, seed), enet_path=enet, device=device)
+        results[name] = evaluate_completion(model, scans, progress=progress, desc=f"evaluate RevealNet {name}")
     for r in results.values():
         r["by_completeness"] = (ap_by_completeness(r["instances"], r["completeness"])
                                 if r["completion"] is not None else None)
@@ -211,7 +191,8 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
                   "scans": r["scans"]} for v, r in results.items()}
     if "3D-SIS" in metrics:
         metrics["3D-SIS"]["variant"] = sis_variant
-    write_json(out / "revealnet_metrics.json", metrics)
+    checked = claims(results, [f"revealnet seed {k}" for k in repeat_seeds])
+    write_json(out / "revealnet_metrics.json", metrics | ({"claims": checked} if checked else {}))
     parts = []
     for kind, name in (("completion", "Semantic instance completion AP (complete masks over the grid), cf. Table 4.1"),
                        ("box", "Detection AP (amodal boxes), cf. Table 4.3"),
@@ -222,6 +203,7 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
             if table:
                 parts.append(f"### {name}, IoU {th}, {split} scans\n\n{table}\n")
     parts.append(_completeness_table(results, split))
+    parts.append(claims_table(checked, split))
     atomic_write_text(out / "revealnet_tables.md", "\n".join(p for p in parts if p))
     return results
 
@@ -238,4 +220,66 @@ def _completeness_table(results: dict, split: str) -> str:
     for variant, bins in rows.items():
         lines.append("| " + " | ".join([variant] + ["n/a" if np.isnan(b["map"]) else f"{100 * b['map']:.1f}"
                                                     for b in bins]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+#: The goals of Chapter 4 as (what, table, row, compared row, floor): row's mAP@0.5 in that table above the
+#: compared row's (or, with no compared row, at least ``floor``). The dissertation's ScanNet values: completion
+#: 21.8 against 5.2 (SC + IS) and 5.5 (IS + SC), 17.0 (no proxy), 14.5 (no colour); detection 36.4 against 31.9
+#: (no compl) and 25.7 (3D-SIS).
+CLAIMS = (
+    ("completion mAP@0.5 >= 0.35", "completion", "revealnet", None, 0.35),
+    ("completion above SC + IS", "completion", "revealnet", "SC + IS", None),
+    ("completion above IS + SC", "completion", "revealnet", "IS + SC", None),
+    ("detection above no compl", "box", "revealnet", "no-compl", None),
+    ("detection above 3D-SIS", "box", "revealnet", "3D-SIS", None),
+    ("proxy loss helps completion", "completion", "revealnet", "no-proxy", None),
+    ("colour helps completion", "completion", "revealnet", "no-color", None),
+)
+
+
+def claims(results: dict, repeats: list[str]) -> list[dict]:
+    """Each of :data:`CLAIMS` whose rows ``results`` holds: the two mAP@0.5 values, their ``gap`` and the
+    ``spread`` of the full model in that table (the largest distance of a repeat in ``repeats`` from the
+    "revealnet" row, None without repeats), and ``verdict``: "holds" / "does not hold", and for a comparison
+    whether the gap "exceeds the seed spread" (``gap > spread``) or is "within the seed spread"."""
+    def map50(row: str, table: str) -> float:
+        result = results[row][table]
+        return float(result.mean[list(result.thresholds).index(0.5)])
+
+    checked = []
+    for what, table, row, other, floor in CLAIMS:
+        needed = [row] + ([other] if other else [])
+        if any(results.get(r, {}).get(table) is None for r in needed):
+            continue
+        value = map50(row, table)
+        reps = [map50(r, table) for r in repeats if results.get(r, {}).get(table) is not None]
+        spread = max(abs(v - value) for v in reps) if reps else None
+        entry = {"claim": what, "table": table, "row": row, "value": value, "spread": spread}
+        if other is None:
+            entry |= {"floor": floor, "verdict": "holds" if value >= floor else "does not hold"}
+        else:
+            base = map50(other, table)
+            gap = value - base
+            verdict = "holds" if gap > 0 else "does not hold"
+            if spread is not None:
+                verdict += ", beyond the seed spread" if abs(gap) > spread else ", within the seed spread"
+            entry |= {"compared": other, "compared_value": base, "gap": gap, "verdict": verdict}
+        checked.append(entry)
+    return checked
+
+
+def claims_table(checked: list[dict], split: str) -> str:
+    """Markdown: the checked goals (:func:`claims`), values in mAP@0.5 (%)."""
+    if not checked:
+        return ""
+    def pct(v) -> str:
+        return "n/a" if v is None or np.isnan(v) else f"{100 * v:.1f}"
+
+    lines = [f"### Goals of Chapter 4, mAP@0.5 (%), {split} scans (spread: the full model's seeds)\n",
+             "| goal | RevealNet | compared | gap | seed spread | verdict |", "|---|---|---|---|---|---|"]
+    for c in checked:
+        compared = f"{c['compared']} {pct(c['compared_value'])}" if "compared" in c else f"floor {pct(c['floor'])}"
+        lines.append(f"| {c['claim']} | {pct(c['value'])} | {compared} | {pct(c.get('gap'))} | {pct(c['spread'])} "
+                     f"| {c['verdict']} |")
     return "\n".join(lines) + "\n"

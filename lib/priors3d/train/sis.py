@@ -18,9 +18,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
-import torch
 
 from ..data.datasets import ChunkDataset, load_split, observed_boxes
 from ..data.scan import Scan
@@ -28,11 +28,10 @@ from ..eval.benchmark_files import ground_truth_ids, write_ground_truth, write_p
 from ..eval.detection import evaluate_detector, variant_table
 from ..io import atomic_write_text, write_json
 from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
-from ..validation import check_int
 from .checkpoint import load_checkpoint
-from .enet import encoder_for, load_enet
-from .detector import train_on_chunks
-from .loop import ConstantThenDecay, check_checkpoint_free, stages_from_steps, write_training_summary
+from .detector import Recipe, new_detector, train_on_chunks
+from .enet import encoder_for
+from .loop import check_checkpoint_free, write_training_summary
 
 __all__ = ["VARIANTS", "RECIPES", "SISRecipe", "CHECKPOINT_KIND", "build_model", "training_box_sizes", "train_sis",
            "load_sis", "checkpoint_path", "evaluate_variants"]
@@ -45,34 +44,14 @@ VARIANTS = {"geo": (False, 0), "geo+1view": (True, 1), "geo+3views": (True, 3), 
 
 
 @dataclass(frozen=True)
-class SISRecipe:
-    """Steps per stage (rpn, classifier, mask), optimiser and learning rate of a training run.
+class SISRecipe(Recipe):
+    """Steps per stage (rpn, classifier, mask), optimiser and learning rate of a 3D-SIS run
+    (:class:`~priors3d.train.detector.Recipe`). The compact schedule and its measurements are in
+    ``docs/3d-sis.md``."""
 
-    The last ``lr_decay_steps`` steps train at ``lr / 10`` (the dissertation divides its rate by 10 every
-    100k steps; rescaled here). The compact schedule and its measurements are in ``docs/3d-sis.md``.
-    """
+    STAGES: ClassVar[tuple] = STAGES
 
     steps: tuple = (250, 300, 250)
-    optimizer: str = "adam"
-    lr: float = 1e-3
-    lr_decay_steps: int = 100
-    momentum: float = 0.9
-    weight_decay: float = 0.0
-    batch_size: int = 2
-    checkpoint_every: int = 50
-
-    def __post_init__(self):
-        stages_from_steps(STAGES, self.steps)  # one positive length per stage
-        check_int("lr_decay_steps", self.lr_decay_steps, 0)
-
-    def schedule(self) -> ConstantThenDecay:
-        """Learning rate per step (0-based): ``lr``, and ``lr / 10`` for the last ``lr_decay_steps``."""
-        return ConstantThenDecay(self.lr, int(sum(self.steps)), self.lr_decay_steps)
-
-    def to_dict(self) -> dict:
-        return {"steps": list(self.steps), "optimizer": self.optimizer, "lr": self.lr,
-                "lr_decay_steps": self.lr_decay_steps, "momentum": self.momentum,
-                "weight_decay": self.weight_decay, "batch_size": self.batch_size}
 
 
 RECIPES = {"compact": SISRecipe(), "quick": SISRecipe(steps=(4, 4, 4), lr_decay_steps=4, checkpoint_every=2)}
@@ -131,16 +110,13 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     scans = load_split(data_dir, "train", limit=limit_scans)
     voxel_size = float(scans[0].grid.voxel_size)
     small, large = anchors_from_boxes(training_box_sizes(scans), voxel_size, seed=seed)
-    channels = load_enet(enet_path).feature_channels if use_color and enet_path is not None else 0
-    config = SISConfig(anchors_small=small, anchors_large=large, voxel_size=voxel_size, use_color=use_color,
-                       color_channels=channels)
-    torch.manual_seed(seed)
-    model = build_model(config, enet_path, device)
+    config = SISConfig(anchors_small=small, anchors_large=large, voxel_size=voxel_size, use_color=use_color)
+    model, config = new_detector(SIS3D, config, enet_path, seed=seed, device=device, what=f"variant {variant!r}")
     run_config = {"model": config.to_dict(), "recipe": recipe.to_dict(), "variant": variant, "seed": seed,
                   "train_scans": [s.name for s in scans]}
     dataset = ChunkDataset(scans, num_views=num_views, seed=seed, pad=True)
 
-    run = train_on_chunks(model, dataset, recipe, stages=stages_from_steps(STAGES, recipe.steps), seed=seed,
+    run = train_on_chunks(model, dataset, recipe, stages=recipe.stages(), seed=seed,
                           device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
                           overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
     return write_training_summary(run, out / f"sis_{variant}_train.json", variant=variant,
