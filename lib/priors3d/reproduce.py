@@ -276,7 +276,8 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
                                     repeat_seeds=REVEALNET_REPEAT_SEEDS)
 
     steps.append(Step("eval revealnet", [{"recipe": recipe, "repeat_seeds": list(REVEALNET_REPEAT_SEEDS)}],
-                      [revealnet_out / "revealnet_metrics.json", revealnet_out / "revealnet_tables.md"],
+                      [revealnet_out / name for name in ("revealnet_metrics.json", "revealnet_claims.json",
+                                                         "revealnet_tables.md")],
                       eval_revealnet_step))
     return steps
 
@@ -390,6 +391,7 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "sis": read_json(out / "sis" / "sis_metrics.json", default=None),
         "sis_tables": (out / "sis" / "sis_tables.md").read_text() if (out / "sis" / "sis_tables.md").exists() else None,
         "revealnet": read_json(out / "revealnet" / "revealnet_metrics.json", default=None),
+        "revealnet_claims": read_json(out / "revealnet" / "revealnet_claims.json", default=None),
         "revealnet_tables": _read_text(out / "revealnet" / "revealnet_tables.md"),
     }
 

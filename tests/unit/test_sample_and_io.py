@@ -226,5 +226,5 @@ def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_
     repeat = dict((name, args) for name, args, _ in started)["revealnet seed 1"]
     assert repeat[:5] == ["revealnet", "--variant", "revealnet", "--seed", "1"] and "--force" in repeat
     assert {args[0] for _, args, _ in started} == {"revealnet", "completion"} and len(started) == len(VARIANTS) + 3
-    assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_tables.md"}
+    assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_claims.json", "revealnet_tables.md"}
     assert rep._result_parameters(tmp_path, tmp_path / "data")["REVEALNET_RESULTS_DIR"].endswith("revealnet")

@@ -154,8 +154,9 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
                                 progress: bool = True, sis_variant: str | None = SIS_REFERENCE,
                                 repeat_seeds=(), device="cpu", limit_scans: int | None = None) -> dict:
     """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`)
-    and write ``<out_dir>/revealnet_metrics.json`` and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, and the
-    completion AP by completeness of Figure 4.5).
+    and write ``<out_dir>/revealnet_metrics.json`` (per row), ``<out_dir>/revealnet_claims.json`` (the goals,
+    :func:`claims`) and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, the completion AP by completeness of
+    Figure 4.5, the goals).
 
     ``sis_variant``: the trained 3D-SIS variant (``models_dir/sis_<variant>.pt``) scored on the same scans as the
     row "3D-SIS" when its checkpoint exists (its masks are the observed surface only), with the decoupled
@@ -192,7 +193,8 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     if "3D-SIS" in metrics:
         metrics["3D-SIS"]["variant"] = sis_variant
     checked = claims(results, [f"revealnet seed {k}" for k in repeat_seeds])
-    write_json(out / "revealnet_metrics.json", metrics | ({"claims": checked} if checked else {}))
+    write_json(out / "revealnet_metrics.json", metrics)
+    write_json(out / "revealnet_claims.json", checked)
     parts = []
     for kind, name in (("completion", "Semantic instance completion AP (complete masks over the grid), cf. Table 4.1"),
                        ("box", "Detection AP (amodal boxes), cf. Table 4.3"),
