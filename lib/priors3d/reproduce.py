@@ -35,8 +35,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from .data.datasets import DATA_SEED, DATA_SETTINGS, DATASET_FILE, SPLITS, default_data_dir
 from .io import atomic_write_text, read_json, write_json
 
@@ -429,22 +427,6 @@ def _markdown_table(rows: list[dict]) -> list[str]:
     return lines + ["| " + " | ".join(_fmt(row.get(c, "")) for c in columns) + " |" for row in rows]
 
 
-def _forward_time_table(results: dict) -> list[str]:
-    """Table 4.7's analogue: forward seconds (with masks) of each variant (a model's per-variant metrics) by
-    scan size, smallest scan first."""
-    variants = list(results)
-    scans = sorted(results[variants[0]]["scans"], key=lambda e: int(np.prod(e["shape"])))
-    seconds = {v: {e["name"]: e["seconds"] for e in results[v]["scans"]} for v in variants}
-    lines = ["", "Forward pass time by scan size (cf. Table 4.7; seconds, with masks, colour variants with all frames):", "",
-             "| scan | grid (voxels) | voxels | frames | " + " | ".join(variants) + " |",
-             "| --- | --- | ---: | ---: | " + " | ".join("---:" for _ in variants) + " |"]
-    for e in scans:
-        cells = [f"{seconds[v].get(e['name'], float('nan')):.2f}" for v in variants]
-        lines.append(f"| {e['name']} | {' x '.join(str(n) for n in e['shape'])} | {int(np.prod(e['shape'])):,d} | "
-                     f"{e['frames']} | " + " | ".join(cells) + " |")
-    return lines
-
-
 def render_report(metrics: dict) -> str:
     """``REPORT.md`` text from the metrics dict written by :func:`reproduce`."""
     env = metrics["environment"]
@@ -519,7 +501,6 @@ def render_report(metrics: dict) -> str:
         if timing:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
-            lines += _forward_time_table(metrics["sis"])
     if metrics.get("revealnet_tables"):
         lines += ["", "## RevealNet on the test scans (`python -m priors3d train revealnet`, "
                       "`python -m priors3d eval revealnet`)", "", metrics["revealnet_tables"]]
@@ -527,7 +508,6 @@ def render_report(metrics: dict) -> str:
         if timing:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
-            lines += _forward_time_table(metrics["revealnet"])
     bp = metrics.get("bench_backprojection")
     if bp:
         s = bp["settings"]

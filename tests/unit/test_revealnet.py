@@ -323,6 +323,7 @@ def test_cli_trains_and_evaluates_revealnet(tmp_path, capsys):
     tables = (tmp_path / "eval" / "revealnet_tables.md").read_text()
     for title in ("Semantic instance completion AP", "Detection AP (amodal boxes)", "Instance segmentation AP"):
         assert tables.count(title) == 2  # IoU 0.25 and 0.5
+    assert "Forward pass by scan size" in tables
 
 
 def test_completion_ap_split_by_completeness(scans):

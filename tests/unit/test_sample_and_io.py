@@ -185,12 +185,15 @@ def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
     assert "## Synthetic dataset" in report and "| chair | 2 | 0 | 0 | 2 |" in report and "50.0 %" in report
 
 
-def test_report_lists_forward_times_by_scan_size():
+def test_tables_list_forward_times_by_scan_size():
+    from priors3d.eval.detection import forward_time_table
+
     scans = [{"name": "big", "shape": [80, 80, 40], "frames": 40, "seconds": 3.0},
              {"name": "small", "shape": [40, 40, 40], "frames": 30, "seconds": 1.0}]
     sis = {"geo": {"seconds_per_scan": 1.5, "scans": [dict(s, seconds=s["seconds"] / 2) for s in scans]},
            "geo+5views": {"seconds_per_scan": 2.0, "scans": scans}}
-    lines = rep._forward_time_table(sis)
+    lines = forward_time_table(sis).splitlines()
+    assert "| scan | grid (voxels) | voxels | frames | geo | geo+5views |" in lines and forward_time_table({}) == ""
     rows = [line for line in lines if line.startswith("| small") or line.startswith("| big")]
     assert rows == ["| small | 40 x 40 x 40 | 64,000 | 30 | 0.50 | 1.00 |", "| big | 80 x 80 x 40 | 256,000 | 40 | 1.50 | 3.00 |"]
 

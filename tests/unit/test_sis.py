@@ -340,7 +340,8 @@ def test_evaluate_variants_writes_tables_and_benchmark_files_that_agree(tmp_path
     sis_train.train_sis(SAMPLE, tmp_path / "models", variant="geo", recipe=recipe, progress=False)
     results = sis_train.evaluate_variants(SAMPLE, tmp_path / "models", tmp_path / "sis", ("geo",), split="val",
                                           progress=False)
-    assert "geo" in (tmp_path / "sis" / "sis_tables.md").read_text()
+    tables = (tmp_path / "sis" / "sis_tables.md").read_text()
+    assert "| geo |" in tables and "Forward pass by scan size" in tables
     assert set(json.loads((tmp_path / "sis" / "sis_metrics.json").read_text())) == {"geo"}
     mask = results["geo"]["mask"]
     from_files = evaluate_folders(tmp_path / "sis" / "benchmark" / "pred", tmp_path / "sis" / "benchmark" / "gt",

@@ -25,7 +25,7 @@ from ..data.scan import Scan
 from .instances import Instances, evaluate_instances, mask_iou
 
 __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
-           "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table"]
+           "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table", "forward_time_table"]
 
 DOMAINS = ("surface", "grid")
 _CLASS_IDS = [semantic_id(i) for i in range(len(THING_NAMES))]
@@ -161,6 +161,25 @@ def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc
             "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])), "scans": timings,
             "instances": [(s.name, p, g) for s, p, g in zip(scans, complete_preds, complete_gts)],
             "completeness": [np.asarray(s.completeness, dtype=np.float64) for s in scans]}
+
+
+def forward_time_table(results: dict, split: str = "test") -> str:
+    """Markdown in the form of Tables 4.7 / 4.8: each row's forward seconds (with masks) per whole scan, by scan
+    size, smallest first. ``results``: row -> a dict with the ``"scans"`` timings of :func:`evaluate_detector`
+    or :func:`evaluate_completion` (name, shape, frames, seconds)."""
+    rows = list(results)
+    if not rows:
+        return ""
+    scans = sorted(results[rows[0]]["scans"], key=lambda e: int(np.prod(e["shape"])))
+    seconds = {r: {e["name"]: e["seconds"] for e in results[r]["scans"]} for r in rows}
+    lines = [f"### Forward pass by scan size, seconds per whole {split} scan (with masks; colour with all frames), "
+             f"cf. Table 4.7\n", "| scan | grid (voxels) | voxels | frames | " + " | ".join(rows) + " |",
+             "| --- | --- | ---: | ---: | " + " | ".join("---:" for _ in rows) + " |"]
+    for e in scans:
+        cells = [f"{seconds[r].get(e['name'], float('nan')):.2f}" for r in rows]
+        lines.append(f"| {e['name']} | {' x '.join(str(n) for n in e['shape'])} | {int(np.prod(e['shape'])):,d} | "
+                     f"{e['frames']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 #: Edges of the completeness bins of :func:`ap_by_completeness` (Figure 4.5 splits by degree of completeness).

@@ -25,7 +25,7 @@ import numpy as np
 from ..data.datasets import ChunkDataset, load_split
 from ..data.prepare import MAX_CHUNK_FRAMES
 from ..data.scan import Scan
-from ..eval.detection import ap_by_completeness, evaluate_completion, variant_table
+from ..eval.detection import ap_by_completeness, evaluate_completion, forward_time_table, variant_table
 from ..geometry.boxes import boxes_metres_to_voxels
 from ..io import atomic_write_text, write_json
 from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_amodal_boxes
@@ -156,7 +156,7 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`)
     and write ``<out_dir>/revealnet_metrics.json`` (per row), ``<out_dir>/revealnet_claims.json`` (the goals,
     :func:`claims`) and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, the completion AP by completeness of
-    Figure 4.5, the goals).
+    Figure 4.5, the forward time by scan size of Tables 4.7 / 4.8, the goals).
 
     ``sis_variant``: the trained 3D-SIS variant (``models_dir/sis_<variant>.pt``) scored on the same scans as the
     row "3D-SIS" when its checkpoint exists (its masks are the observed surface only), with the decoupled
@@ -205,6 +205,7 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
             if table:
                 parts.append(f"### {name}, IoU {th}, {split} scans\n\n{table}\n")
     parts.append(_completeness_table(results, split))
+    parts.append(forward_time_table(results, split))
     parts.append(claims_table(checked, split))
     atomic_write_text(out / "revealnet_tables.md", "\n".join(p for p in parts if p))
     return results

@@ -25,7 +25,7 @@ import numpy as np
 from ..data.datasets import ChunkDataset, load_split, observed_boxes
 from ..data.scan import Scan
 from ..eval.benchmark_files import ground_truth_ids, write_ground_truth, write_predictions
-from ..eval.detection import evaluate_detector, variant_table
+from ..eval.detection import evaluate_detector, forward_time_table, variant_table
 from ..io import atomic_write_text, write_json
 from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
 from .checkpoint import load_checkpoint
@@ -138,9 +138,9 @@ def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), s
     """Evaluate trained variants on a split's whole scans; write the tables, metrics and benchmark files.
 
     Writes ``<out_dir>/sis_metrics.json`` (per-variant APTables and forward timings), ``<out_dir>/sis_tables.md``
-    (the analogues of Tables 3.3 and 3.5 at IoU 0.25 and 0.5) and, for the last variant, the predictions
-    and ground truth in the ScanNet benchmark format under ``<out_dir>/benchmark/{pred,gt}`` (one line per
-    voxel of the evaluation domain), which ``python -m priors3d eval-instances`` reads. ``device``: where the
+    (the analogues of Tables 3.3 and 3.5 at IoU 0.25 and 0.5, and the forward time by scan size) and, for
+    the last variant, the predictions and ground truth in the ScanNet benchmark format under
+    ``<out_dir>/benchmark/{pred,gt}`` (one line per voxel of the evaluation domain), which ``python -m priors3d eval-instances`` reads. ``device``: where the
     models run (the scores are computed on the CPU).
     """
     models_dir, out = Path(models_dir), Path(out_dir)
@@ -164,5 +164,6 @@ def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), s
                        ("box", "Detection AP (box IoU), cf. Table 3.5")):
         for th in (0.25, 0.5):
             parts.append(f"### {name}, IoU {th}, {split} scans\n\n{variant_table(results, kind, th)}\n")
+    parts.append(forward_time_table(results, split))
     atomic_write_text(out / "sis_tables.md", "\n".join(parts))
     return results
