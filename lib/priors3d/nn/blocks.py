@@ -35,20 +35,17 @@ MAX_IMPLICIT_PADDING = 3
 
 
 class PaddedConv3d(nn.Conv3d):
-    """A 3D convolution that zero-pads its input by ``same_padding`` on every side itself, then convolves
-    without padding: the same values as ``nn.Conv3d(..., padding=same_padding)`` (to float rounding).
+    """A 3D convolution with 'same' ``padding`` (as ``nn.Conv3d``'s attribute) that zero-pads its input itself
+    and then convolves without padding: the values of ``nn.Conv3d(..., padding=padding)`` (to float rounding).
 
     Why: on the CPU, oneDNN has no fast kernel for a 3D convolution padded by more than 3 (the 9 x 9 x 9
     layer of RevealNet's completion head fell back to its reference loop: 1.0 s for a 16-channel 24^3
     crop, against 0.07 s with the input padded first, one thread, forward pass).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel: int, same_padding: int, stride: int = 1):
-        super().__init__(in_channels, out_channels, kernel, stride=stride, padding=0)
-        self.same_padding = int(same_padding)
-
     def forward(self, x):
-        return super().forward(F.pad(x, (self.same_padding,) * 6))
+        return F.conv3d(F.pad(x, [p for p in reversed(self.padding) for _ in (0, 1)]), self.weight, self.bias,
+                        self.stride, 0, self.dilation, self.groups)
 
 
 def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Conv3d:
@@ -56,7 +53,7 @@ def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1
     a :class:`PaddedConv3d` when that padding exceeds :data:`MAX_IMPLICIT_PADDING`."""
     padding = kernel // 2 if kernel % 2 == 1 else 0
     if padding > MAX_IMPLICIT_PADDING:
-        return PaddedConv3d(in_channels, out_channels, kernel, padding, stride=stride)
+        return PaddedConv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
     return nn.Conv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
 
 
