@@ -169,7 +169,10 @@ def completed_sample(sample: DetectionSample, occupancy: torch.Tensor, threshold
 
 class SceneThenInstances:
     """*SC + IS*: complete the scene, then segment instances on the completed geometry with 3D-SIS; each
-    detection's complete mask is its 3D-SIS mask within the predicted complete occupancy."""
+    detection's complete mask is its 3D-SIS mask on the completed scan (which covers the predicted voxels
+    where they look like surface). Its masks are not cut to the predicted occupancy: that would drop the
+    observed surface wherever the scene network misses it (trained for 300 steps, it predicts 1-1.5 % of a
+    test scan's voxels against 2-5 % in the target)."""
 
     def __init__(self, scene: SceneCompletionNet, sis, threshold: float = 0.5):
         self.scene, self.sis, self.threshold = scene.eval(), sis.eval(), float(threshold)
@@ -181,8 +184,7 @@ class SceneThenInstances:
     def predict(self, sample: DetectionSample, with_masks: bool = True) -> Completions:
         occupancy = self.scene.occupancy(sample.geometry)
         det = self.sis.predict(completed_sample(sample, occupancy, self.threshold), with_masks=with_masks)
-        masks = None if det.masks is None else det.masks & (occupancy > self.threshold)[None]
-        return Completions(det.boxes, det.labels, det.scores, masks, occupancy)
+        return Completions(det.boxes, det.labels, det.scores, det.masks, occupancy)
 
 
 class InstancesThenShapes:
