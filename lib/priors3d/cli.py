@@ -299,7 +299,8 @@ def _eval_sis(args) -> int:
 
 
 def _eval_revealnet(args) -> int:
-    from .train.revealnet import VARIANTS, claims, claims_table, evaluate_revealnet_variants
+    from .io import read_json
+    from .train.revealnet import VARIANTS, claims_table, evaluate_revealnet_variants
 
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
@@ -310,12 +311,12 @@ def _eval_revealnet(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for row, r in results.items():
-        name = row if row in ("3D-SIS", "SC + IS", "IS + SC") else f"RevealNet {row}"
+        name = f"RevealNet {row}" if row.split(" seed ")[0] in VARIANTS else row  # else 3D-SIS or a baseline
         if r["completion"] is not None:
             print(r["completion"].format(title=f"{name}: semantic instance completion AP, {args.split} scans"))
         print(r["box"].format(title=f"{name}: detection AP (amodal boxes)"))
         print(f"forward pass: {r['seconds_per_scan']:.2f} s per whole scan\n")
-    print(claims_table(claims(results, [f"revealnet seed {k}" for k in args.repeat_seeds]), args.split))
+    print(claims_table(read_json(Path(args.out) / "revealnet_claims.json"), args.split))
     print(f"tables: {Path(args.out) / 'revealnet_tables.md'}")
     return 0
 
