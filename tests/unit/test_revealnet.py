@@ -78,10 +78,22 @@ def test_wide_kernels_pad_their_input_first_with_the_values_of_a_padded_convolut
     assert isinstance(conv, PaddedConv3d) == (kernel // 2 > MAX_IMPLICIT_PADDING)
     reference = nn.Conv3d(5, 3, kernel, padding=kernel // 2)
     reference.load_state_dict(conv.state_dict())  # the same parameters under the same names
-    x = torch.randn(2, 5, 6, 9, 4, dtype=torch.float64)
+    x = torch.randn(2, 5, 6, 9, 4, dtype=torch.float64, requires_grad=True)
     conv, reference = conv.double(), reference.double()
-    assert conv(x).shape == (2, 3, 6, 9, 4)  # 'same' padding: the resolution is kept
-    torch.testing.assert_close(conv(x), reference(x))
+    out, expected = conv(x), reference(x)
+    assert out.shape == (2, 3, 6, 9, 4)  # 'same' padding: the resolution is kept
+    torch.testing.assert_close(out, expected)
+    # and the same gradients for the input, the kernel and the bias
+    g = torch.randn_like(out)
+    got = torch.autograd.grad(out, (x, conv.weight, conv.bias), g)
+    want = torch.autograd.grad(expected, (x, reference.weight, reference.bias), g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+
+
+def test_wide_kernels_refuse_a_stride_they_do_not_support():
+    with pytest.raises(ValueError, match="stride"):
+        conv3d(4, 4, 9, stride=2)
 
 
 def test_box_crops_with_full_context_equal_a_whole_volume_pass():

@@ -10,6 +10,7 @@ shift), which does not depend on the batch.
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import nn
 
@@ -34,18 +35,57 @@ def norm3d(norm: str | None, channels: int) -> list[nn.Module]:
 MAX_IMPLICIT_PADDING = 3
 
 
-class PaddedConv3d(nn.Conv3d):
-    """A 3D convolution with 'same' ``padding`` (as ``nn.Conv3d``'s attribute) that zero-pads its input itself
-    and then convolves without padding: the values of ``nn.Conv3d(..., padding=padding)`` (to float rounding).
+class _SameConv3d(torch.autograd.Function):
+    """``F.conv3d(x, weight, bias, padding=padding)`` for odd kernels, stride 1, computed as unpadded
+    convolutions in both directions: the input zero-padded first, and its gradient as the output gradient
+    zero-padded by ``padding`` convolved with the flipped, transposed kernel (torch's own backward pads that
+    convolution implicitly, which for a padding above 3 runs oneDNN's reference loop).
 
-    Why: on the CPU, oneDNN has no fast kernel for a 3D convolution padded by more than 3 (the 9 x 9 x 9
-    layer of RevealNet's completion head fell back to its reference loop: 1.0 s for a 16-channel 24^3
-    crop, against 0.07 s with the input padded first, one thread, forward pass).
+    x: (B, C, X, Y, Z), weight: (O, C, k, k, k), bias: (O,) or None, padding: (3,) ints (k // 2)
+    -> (B, O, X, Y, Z).
     """
 
+    @staticmethod
+    def forward(ctx, x, weight, bias, padding):
+        ctx.pad = [p for p in reversed(padding) for _ in (0, 1)]  # F.pad order: last dimension first
+        ctx.has_bias = bias is not None
+        ctx.save_for_backward(x, weight)
+        return F.conv3d(F.pad(x, ctx.pad), weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = F.conv3d(F.pad(grad, ctx.pad), weight.flip(2, 3, 4).transpose(0, 1))
+        want_w, want_b = ctx.needs_input_grad[1], ctx.has_bias and ctx.needs_input_grad[2]
+        if want_w or want_b:
+            _, grad_w, grad_b = torch.ops.aten.convolution_backward(
+                grad, F.pad(x, ctx.pad), weight, [weight.shape[0]] if ctx.has_bias else None, [1] * 3, [0] * 3,
+                [1] * 3, False, [0] * 3, 1, [False, want_w, want_b])
+        return grad_x, grad_w, grad_b, None
+
+
+class PaddedConv3d(nn.Conv3d):
+    """A 3D convolution with 'same' ``padding`` (as ``nn.Conv3d``'s attribute) that zero-pads its input itself
+    and then convolves without padding: the values and gradients of ``nn.Conv3d(..., padding=padding)`` (to
+    float rounding). Odd kernels and stride 1 only (the wide kernels that need it keep the resolution).
+
+    Why: on the CPU, oneDNN has no fast kernel for a 3D convolution padded by more than 3. The 9 x 9 x 9
+    layer of RevealNet's completion head fell back to its reference loop: 1.0 s for a 16-channel 24^3 crop,
+    against 0.07 s with the input padded first (one thread, forward pass). The backward pass is computed
+    without implicit padding too (:class:`_SameConv3d`): forward and backward of a 16-channel 12 x 17 x 10
+    crop take 30 ms against nn.Conv3d's 113 ms.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.stride != (1, 1, 1) or self.dilation != (1, 1, 1) or self.groups != 1:
+            raise ValueError(f"PaddedConv3d supports stride 1, dilation 1 and groups 1, got stride={self.stride}, "
+                             f"dilation={self.dilation}, groups={self.groups}")
+
     def forward(self, x):
-        return F.conv3d(F.pad(x, [p for p in reversed(self.padding) for _ in (0, 1)]), self.weight, self.bias,
-                        self.stride, 0, self.dilation, self.groups)
+        return _SameConv3d.apply(x, self.weight, self.bias, self.padding)
 
 
 def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Conv3d:
