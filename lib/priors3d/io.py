@@ -3,12 +3,14 @@ half-written file (write to a temporary file in the same folder, then rename ove
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "write_json", "read_json", "save_npz", "sha256_file", "check_keys"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "write_json", "read_json", "save_npz", "sha256_file", "check_keys",
+           "JsonConfig"]
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
@@ -92,3 +94,22 @@ def check_keys(data, keys, name: str = "data") -> dict:
     if missing or unknown:
         raise ValueError(f"{name}: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
     return data
+
+
+class JsonConfig:
+    """Mixin for a model's configuration dataclass, saved in its checkpoints as JSON.
+
+    ``to_dict()`` gives JSON types only (tuples as lists); ``cls.from_dict(d)`` reverses it (lists back to
+    tuples for the fields whose default is a tuple) and raises a ValueError naming any unknown key.
+    """
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(d) - set(fields)
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}; expected a subset of {sorted(fields)}")
+        return cls(**{k: tuple(v) if isinstance(fields[k].default, tuple) else v for k, v in d.items()})

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from ..data.datasets import GEOMETRY_CHANNELS, DetectionSample, pad_geometry, padded_shape
+from ..io import JsonConfig
 from ..nn.blocks import Bottleneck3d, norm3d
 from ..nn.mask import box_window
 from .revealnet import Completions, RevealNetBackbone, RevealNetConfig, proxy_target
@@ -74,19 +75,12 @@ class SceneCompletionNet(nn.Module):
 
 
 @dataclass
-class ShapeCompletionConfig:
+class ShapeCompletionConfig(JsonConfig):
     """Widths of :class:`ShapeCompletionNet` and the crop it reads (``margin`` voxels around the box)."""
 
     widths: tuple = (16, 32)
     norm: str = "instance"
     margin: int = 2
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ShapeCompletionConfig":
-        return cls(**{k: tuple(v) if k == "widths" else v for k, v in d.items()})
 
 
 def _block(conv: nn.Module, norm: str, width: int) -> nn.Sequential:

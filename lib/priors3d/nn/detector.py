@@ -11,7 +11,6 @@ back-projects a sample's frames (:meth:`ColorDetector.color_volume`) and builds 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -20,6 +19,7 @@ from torch import nn
 
 from ..classes import NUM_THINGS
 from ..geometry.boxes import BoxCoder
+from ..io import JsonConfig
 from .backprojection import freeze_encoder, sample_color_volume
 from .roi import RoIHead
 from .rpn import RegionProposalNetwork
@@ -28,8 +28,9 @@ __all__ = ["DetectorConfig", "ColorDetector"]
 
 
 @dataclass
-class DetectorConfig:
-    """The settings shared by the 3D detectors; saved in checkpoints, which refuse another configuration.
+class DetectorConfig(JsonConfig):
+    """The settings shared by the 3D detectors; saved in checkpoints (:class:`~priors3d.io.JsonConfig`), which
+    refuse another configuration.
 
     Anchor sizes are in voxels (x, y, z), a small and a large set (one per RPN level). The sampling values
     are 3D-SIS's measured ones at our scale (``docs/3d-sis.md``): 512 anchors and 64 RoIs per scan (Section
@@ -61,20 +62,6 @@ class DetectorConfig:
     detection_nms: float = 0.3
     score_threshold: float = 0.05
     depth_tolerance: float | None = None
-
-    def to_dict(self) -> dict:
-        """JSON types only (tuples as lists), as checkpoints store it."""
-        d = dataclasses.asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, d: dict):
-        """The config of :meth:`to_dict`; unknown keys raise a ValueError naming them."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(d) - set(fields)
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}; expected a subset of {sorted(fields)}")
-        return cls(**{k: tuple(v) if isinstance(fields[k].default, tuple) else v for k, v in d.items()})
 
 
 class ColorDetector(nn.Module):
