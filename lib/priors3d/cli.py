@@ -3,6 +3,7 @@
 Commands:
     bench fusion    time priors3d's TSDF fusion against Open3D's on the same frames and grid
     bench backprojection  time the back-projection layer, all views at once vs one view at a time
+    bench sparse    time the sparse 3^3 submanifold convolution against spconv's CPU forward (if installed)
     reproduce       the main job: run every pipeline step into a results folder (resumable)
     student         write student copies of the notebooks (exercise solutions replaced by stubs)
     make-sample     regenerate the committed data sample (data_small/)
@@ -13,6 +14,8 @@ Commands:
     train revealnet train RevealNet variants (revealnet, no-color, no-proxy, no-compl) jointly (resumable)
     train completion  train the scene / shape completion networks of RevealNet's decoupled baselines
     eval revealnet  evaluate trained RevealNet variants on whole test scans: completion, detection, segmentation AP
+    train csc       pre-train PointContrast / Contrastive Scene Contexts on frame pairs, no labels (resumable)
+    eval csc        frozen pre-trained features against random init: correspondence retrieval, linear probe
     eval-instances  instance AP of a ScanNet-benchmark-format prediction folder against a GT folder
 """
 
@@ -87,6 +90,38 @@ def _bench_backprojection(args) -> int:
     d = result["dissertation_table_4_8"]
     print(f"dissertation Table 4.8: colour projection {d['color_projection_s']} s for {d['images']} images at "
           f"{d['voxel_resolution'][0]} x {d['voxel_resolution'][1]} voxels ({d['voxel_size_cm']} cm), sequential")
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def _bench_sparse(args) -> int:
+    from .bench.sparse import run_sparse_benchmark
+    from .io import write_json
+
+    try:
+        result = run_sparse_benchmark(data_dir=args.data_dir, channels=args.channels, voxel_size=args.voxel_size,
+                                      rounds=args.rounds, threads=args.threads)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    s, t = result["settings"], result["seconds"]
+    print(f"submanifold 3^3 convolution on scan {s['scan']}: {s['voxels']:,} voxels of {s['voxel_size'] * 100:g} cm, "
+          f"{s['channels']} -> {s['channels']} channels, {s['torch_threads']} torch thread(s), best of {s['rounds']} "
+          f"alternating rounds")
+    print(f"{'method':<44}{'ms':>10}")
+    names = {"priors3d_with_map": "priors3d, kernel map built in the call", "priors3d_cached_map": "priors3d, kernel map reused",
+             "priors3d_forward_backward": "priors3d forward + backward (map reused)",
+             "spconv_with_map": "spconv, indices built in the call", "spconv_cached_map": "spconv, indices reused"}
+    for key, label in names.items():
+        if key in t:
+            print(f"{label:<44}{1000 * t[key]:>10.1f}")
+    if result["ratios"]:
+        r = result["ratios"]
+        print(f"priors3d's speed relative to spconv {s['spconv']}: {r['cached_map']:.2f}x with maps reused, "
+              f"{r['with_map']:.2f}x with maps built (1.0 = as fast); outputs differ by at most "
+              f"{result['max_abs_difference']:.1e}")
+    print(f"spconv backward on the CPU: {result['spconv_backward']}")
     if args.json:
         write_json(args.json, result)
     return 0
@@ -279,6 +314,52 @@ def _train_completion(args) -> int:
     return 0
 
 
+def _train_csc(args) -> int:
+    from .train.csc import RECIPES, STAGES, VARIANTS, train_csc
+
+    names = list(VARIANTS) if args.variant == "all" else [args.variant]
+    try:
+        if args.preset not in RECIPES:
+            raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
+        recipe = RECIPES[args.preset]
+        if args.steps is not None:
+            recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, STAGES))
+        for variant in names:
+            s = train_csc(_data_dir(args), args.out, variant=variant, recipe=recipe, seed=args.seed,
+                          num_matches=args.num_matches, temperature=args.temperature, resume=args.resume,
+                          overwrite=args.force,
+                          progress=not args.no_progress, device=_device(args.device))
+            print(f"pre-training {variant}: {s['steps']} steps on {s['pairs']} frame pairs (resumed from "
+                  f"{s['resumed_from']}) in {s['train_seconds']:.0f} s, final PointInfoNCE "
+                  f"{s['final_losses'].get('loss_nce', float('nan')):.3f} -> {s['checkpoint']}")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _eval_csc(args) -> int:
+    from .train.csc import RECIPES, VARIANTS, evaluate_pretraining, readout_tables
+
+    variants = list(VARIANTS) if args.variant == "all" else args.variant.split(",")
+    try:
+        for v in variants:
+            if v not in VARIANTS:
+                raise ValueError(f"--variant={v!r}; expected 'all' or a comma-separated list of {list(VARIANTS)}")
+        if args.preset not in RECIPES:
+            raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
+        results = evaluate_pretraining(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),
+                                       random_seeds=tuple(args.random_seeds), num_matches=tuple(args.num_matches),
+                                       temperatures=tuple(args.temperatures), split=args.split,
+                                       min_overlap=RECIPES[args.preset].min_overlap, progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(readout_tables(results, args.split))
+    print(f"tables: {Path(args.out) / 'csc_tables.md'}")
+    return 0
+
+
 def _eval_sis(args) -> int:
     from .train.sis import VARIANTS, evaluate_variants
 
@@ -408,6 +489,15 @@ def build_parser() -> argparse.ArgumentParser:
     backproj.add_argument("--crop-voxels", type=int, default=10, help="edge of the crop the slow reference runs on")
     backproj.add_argument("--json", type=Path, help="write the figures to this JSON file")
     backproj.set_defaults(run=_bench_backprojection)
+    sparse = bench_sub.add_parser("sparse", help="sparse 3^3 submanifold convolution: priors3d vs spconv's CPU forward")
+    sparse.add_argument("--data-dir", default=None, help="dataset folder whose first test scan is used (as for "
+                                                         "bench backprojection)")
+    sparse.add_argument("--channels", type=int, default=32)
+    sparse.add_argument("--voxel-size", type=float, default=0.04, help="metres")
+    sparse.add_argument("--rounds", type=int, default=5)
+    sparse.add_argument("--threads", type=int, default=1, help="torch threads, pinned for the run")
+    sparse.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    sparse.set_defaults(run=_bench_sparse)
 
     rep = sub.add_parser("reproduce", help="the main job: every step into --out, resumable")
     rep.add_argument("--out", default="results")
@@ -472,6 +562,17 @@ def build_parser() -> argparse.ArgumentParser:
     compl.add_argument("--network", default="all", help="scene, shape or all")
     compl.set_defaults(run=_train_completion)
 
+    csc = train_sub.add_parser("csc", help="pre-train PointContrast / Contrastive Scene Contexts on frame pairs "
+                                           "(Section 5.3, no labels)")
+    _detector_training_arguments(csc, "csc", None, None, "steps of the one pre-training stage (default: the "
+                                 "preset's, see priors3d.train.csc.RECIPES)")
+    csc.add_argument("--variant", default="csc", help="pointcontrast, csc-p2, csc-p4, csc (8 partitions), "
+                                                      "csc-released (the released scripts' fast 4) or all")
+    csc.add_argument("--num-matches", type=int, default=None, help="matched voxels sampled per scene (default 1024)")
+    csc.add_argument("--temperature", type=float, default=None,
+                     help="PointInfoNCE temperature (default 0.4, the released scripts'; the paper's configs: 0.07)")
+    csc.set_defaults(run=_train_csc)
+
     evaluate = sub.add_parser("eval", help="evaluate a trained model")
     eval_sub = evaluate.add_subparsers(dest="model", required=True)
     esis = eval_sub.add_parser("sis", help="3D-SIS AP tables on whole scans (Tables 3.3 / 3.5 in miniature)")
@@ -483,6 +584,24 @@ def build_parser() -> argparse.ArgumentParser:
                       help="seeds of repeated runs of the full model (train revealnet --seed SEED), scored as rows "
                            "and used as the spread against which the goals are checked")
     erev.set_defaults(run=_eval_revealnet)
+
+    ecsc = eval_sub.add_parser("csc", help="frozen pre-trained features against random init: correspondence "
+                                           "retrieval and a linear probe on held-out scans")
+    ecsc.add_argument("--preset", default="compact", help="which default dataset folder: compact or quick")
+    ecsc.add_argument("--data-dir", default=None, help="dataset folder (default as for train csc)")
+    ecsc.add_argument("--models", default="results/models", help="folder with csc_<variant>.pt")
+    ecsc.add_argument("--out", default="results/csc", help="folder for csc_metrics.json and csc_tables.md")
+    ecsc.add_argument("--variant", default="pointcontrast,csc", help="'all' or a comma-separated list of variants")
+    ecsc.add_argument("--seeds", type=int, nargs="*", default=[0], metavar="SEED", help="pre-training seeds to score")
+    ecsc.add_argument("--random-seeds", type=int, nargs="*", default=[0, 1], metavar="SEED",
+                      help="seeds of the randomly initialised networks scored as the baseline")
+    ecsc.add_argument("--num-matches", type=int, nargs="*", default=[None], metavar="N",
+                      help="also score runs trained with these matches per scene (train csc --num-matches N)")
+    ecsc.add_argument("--temperatures", type=float, nargs="*", default=[None], metavar="T",
+                      help="also score runs trained with these temperatures (train csc --temperature T)")
+    ecsc.add_argument("--split", default="val", choices=("val", "test"))
+    ecsc.add_argument("--no-progress", action="store_true")
+    ecsc.set_defaults(run=_eval_csc)
 
     ev = sub.add_parser("eval-instances", help="instance AP@0.25/0.5 of benchmark-format prediction files")
     ev.add_argument("--pred", type=Path, required=True, help="folder with <scene>.txt prediction files")

@@ -79,7 +79,8 @@ def _fingerprint(step: Step, library: str) -> str:
 #: Notebook parameters that point at results of earlier steps; passed only to notebooks that declare them.
 def _result_parameters(out: Path, data_dir: Path) -> dict:
     return {"MODELS_DIR": str((out / "models").resolve()), "RESULTS_DIR": str((out / "sis").resolve()),
-            "REVEALNET_RESULTS_DIR": str((out / "revealnet").resolve()), "DATA_DIR": str(data_dir.resolve())}
+            "REVEALNET_RESULTS_DIR": str((out / "revealnet").resolve()), "CSC_RESULTS_DIR": str((out / "csc").resolve()),
+            "DATA_DIR": str(data_dir.resolve())}
 
 
 def _notebook_step(notebook: Path, out: Path, quick: bool, data_dir: Path | None = None) -> Step:
@@ -277,7 +278,37 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
                       [revealnet_out / name for name in ("revealnet_metrics.json", "revealnet_claims.json",
                                                          "revealnet_tables.md")],
                       eval_revealnet_step))
-    return steps
+    return steps + _csc_steps(out, recipe, data_dir, models)
+
+
+#: The main job's pre-training runs (Chapter 5): PointContrast and CSC side by side, seed 0.
+CSC_JOBS = (("csc", 0), ("pointcontrast", 0))
+
+
+def _csc_steps(out: Path, recipe: str, data_dir: Path, models: Path) -> list[Step]:
+    """Pre-train :data:`CSC_JOBS` two at a time (``train csc``), then score their frozen features against random
+    initialisations (``eval csc``)."""
+    from .train.csc import RECIPES, checkpoint_path
+
+    csc_out = out / "csc"
+
+    def train_step(resume: bool):
+        common = _train_arguments(data_dir, models, recipe, resume)
+        jobs = [(f"{v} seed {k}", ["csc", "--variant", v, "--seed", str(k), *common],
+                 models / f"{checkpoint_path(models, v, k).stem}_train.log") for v, k in CSC_JOBS]
+        _train_in_parallel(jobs, models, "pre-training")
+
+    def eval_step(resume: bool):
+        from .train.csc import evaluate_pretraining
+
+        evaluate_pretraining(data_dir, models, csc_out, variants=tuple(dict.fromkeys(v for v, _ in CSC_JOBS)),
+                             seeds=tuple(sorted({k for _, k in CSC_JOBS})), min_overlap=RECIPES[recipe].min_overlap,
+                             progress=False)
+
+    return [Step("train csc", [{"recipe": recipe, "jobs": [list(j) for j in CSC_JOBS], "parallel": PARALLEL_TRAININGS}],
+                 [checkpoint_path(models, v, k) for v, k in CSC_JOBS], train_step),
+            Step("eval csc", [{"recipe": recipe, "jobs": [list(j) for j in CSC_JOBS]}],
+                 [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_step)]
 
 
 def _backprojection_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
@@ -292,11 +323,24 @@ def _backprojection_step(out: Path, quick: bool, data_dir: Path | None = None) -
     return Step("bench backprojection", [settings], [result], run)
 
 
+def _sparse_bench_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
+    result = out / "bench_sparse.json"
+    settings = {"rounds": 1 if quick else 5, "threads": 1}
+
+    def run(resume: bool):
+        from .bench.sparse import run_sparse_benchmark
+
+        write_json(result, run_sparse_benchmark(data_dir=data_dir, **settings))
+
+    return Step("bench sparse", [settings], [result], run)
+
+
 def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
-            + [_bench_step(out, quick), _backprojection_step(out, quick, data_dir)])
+            + [_bench_step(out, quick), _backprojection_step(out, quick, data_dir),
+               _sparse_bench_step(out, quick, data_dir)])
 
 
 def _environment() -> dict:
@@ -391,6 +435,9 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "revealnet": read_json(out / "revealnet" / "revealnet_metrics.json", default=None),
         "revealnet_claims": read_json(out / "revealnet" / "revealnet_claims.json", default=None),
         "revealnet_tables": _read_text(out / "revealnet" / "revealnet_tables.md"),
+        "csc": read_json(out / "csc" / "csc_metrics.json", default=None),
+        "csc_tables": _read_text(out / "csc" / "csc_tables.md"),
+        "bench_sparse": read_json(out / "bench_sparse.json", default=None),
     }
 
 
@@ -508,6 +555,22 @@ def render_report(metrics: dict) -> str:
         if timing:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
+    if metrics.get("csc_tables"):
+        lines += ["", "## Pre-training: PointContrast and Contrastive Scene Contexts (`python -m priors3d train csc`, "
+                      "`python -m priors3d eval csc`)", "", metrics["csc_tables"]]
+    sp = metrics.get("bench_sparse")
+    if sp:
+        s, t = sp["settings"], sp["seconds"]
+        line = (f"Submanifold 3^3 convolution, {s['voxels']:,} voxels x {s['channels']} channels, "
+                f"{s['torch_threads']} thread(s): priors3d {1000 * t['priors3d_cached_map']:.1f} ms forward "
+                f"({1000 * t['priors3d_with_map']:.1f} ms with its kernel map), "
+                f"{1000 * t['priors3d_forward_backward']:.1f} ms forward and backward")
+        if sp["ratios"]:
+            line += (f"; spconv {s['spconv']} {1000 * t['spconv_cached_map']:.1f} ms "
+                     f"({1000 * t['spconv_with_map']:.1f} ms with its map): priors3d runs at "
+                     f"{sp['ratios']['cached_map']:.2f}x spconv's speed ({sp['ratios']['with_map']:.2f}x with maps); "
+                     f"spconv backward: {sp['spconv_backward']}")
+        lines += ["", "## Sparse convolution benchmark (`python -m priors3d bench sparse`)", "", line + "."]
     bp = metrics.get("bench_backprojection")
     if bp:
         s = bp["settings"]

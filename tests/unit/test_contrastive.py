@@ -80,3 +80,6 @@ def test_bad_arguments_are_refused():
         scene_context_partitions(torch.zeros(3, 3), "released", inner=5.0, outer=4.0)
     with pytest.raises(ValueError, match="temperature"):
         point_info_nce(torch.zeros(3, 2), torch.zeros(3, 2), temperature=0.0)
+    eight = scene_context_partitions(torch.randn(6, 3).double(), "angular", 8, radius=0.5)
+    with pytest.raises(ValueError, match="partition_count=4"):  # ids of 8 partitions scored as 4 would drop a ring
+        point_info_nce(torch.randn(6, 2), torch.randn(6, 2), 0.4, eight.clamp(min=4), 4)

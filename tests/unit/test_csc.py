@@ -1,6 +1,7 @@
 """The Contrastive Scene Contexts pre-training model: voxel matches from point matches, the loss per
 scene, and a loss that falls when the model fits one pair."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -79,3 +80,72 @@ def test_config_round_trips_and_refuses_bad_values():
         CSCConfig(scheme="polar")
     with pytest.raises(ValueError, match="partitions"):
         CSCConfig(partitions=3)
+
+
+def test_pretraining_trains_resumes_bit_identically_and_loads(tmp_path, monkeypatch):
+    from priors3d.train import loop as training_loop
+    from priors3d.train.checkpoint import CheckpointError, load_checkpoint
+    from priors3d.train.csc import RECIPES, checkpoint_path, load_csc, train_csc
+
+    recipe = RECIPES["quick"]
+    summary = train_csc(SAMPLE, tmp_path / "a", variant="csc", recipe=recipe, progress=False)
+    assert summary["steps"] == 6 and summary["pairs"] >= 1 and len(summary["final_losses"]) > 0
+    assert np.isfinite(summary["final_losses"]["loss_nce"])
+    state = load_checkpoint(checkpoint_path(tmp_path / "a", "csc"))
+    assert state["kind"] == "csc" and state["step"] == 6 and state["config"]["model"]["partitions"] == 8
+
+    real_save = training_loop.save_checkpoint
+
+    def save_then_stop(path, **kwargs):  # dies right after the step-3 checkpoint
+        real_save(path, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training_loop, "save_checkpoint", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_csc(SAMPLE, tmp_path / "b", variant="csc", recipe=recipe, progress=False)
+    monkeypatch.setattr(training_loop, "save_checkpoint", real_save)
+    torch.manual_seed(99)  # another global random state: the run must not depend on it
+    resumed = train_csc(SAMPLE, tmp_path / "b", variant="csc", recipe=recipe, progress=False, resume=True)
+    assert resumed["resumed_from"] == 3
+    straight, again = load_csc(checkpoint_path(tmp_path / "a", "csc")), load_csc(checkpoint_path(tmp_path / "b", "csc"))
+    for (name, a), b in zip(straight.state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert not straight.training and straight.config.partitions == 8
+
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_csc(SAMPLE, tmp_path / "a", variant="csc", recipe=recipe, progress=False)
+    with pytest.raises(CheckpointError, match="steps"):  # another recipe over the same checkpoint
+        train_csc(SAMPLE, tmp_path / "a", variant="csc", recipe=dataclasses.replace(recipe, steps=(7,)),
+                  progress=False, resume=True)
+    with pytest.raises(ValueError, match="variant='csc-p3'"):
+        train_csc(SAMPLE, tmp_path / "c", variant="csc-p3", recipe=recipe, progress=False)
+
+
+def test_the_learning_rate_decays_by_0_99_every_hundredth_of_the_run():
+    from priors3d.train.csc import CSCRecipe
+
+    schedule = CSCRecipe(steps=(500,)).schedule()
+    assert schedule(0) == schedule(4) == 0.1
+    assert schedule(5) == pytest.approx(0.099) and schedule(499) == pytest.approx(0.1 * 0.99 ** 99)
+    assert CSCRecipe(steps=(50,), decay_every=10).schedule()(25) == pytest.approx(0.1 * 0.99 ** 2)
+    with pytest.raises(ValueError, match="min_overlap"):
+        CSCRecipe(min_overlap=1.5)
+
+
+def test_readouts_score_every_row_and_write_tables(tmp_path):
+    from priors3d.io import read_json
+    from priors3d.train.csc import RECIPES, evaluate_pretraining, train_csc
+
+    train_csc(SAMPLE, tmp_path, variant="pointcontrast", recipe=RECIPES["quick"], progress=False)
+    results = evaluate_pretraining(SAMPLE, tmp_path, tmp_path / "out", variants=("pointcontrast", "csc"),
+                                   random_seeds=(0, 1), probe_frames=4, retrieval_pairs=4, min_overlap=0.1,
+                                   progress=False)
+    # csc has no checkpoint here: only the rows that exist are scored
+    assert list(results) == ["random init seed 0", "random init seed 1", "pointcontrast seed 0"]
+    for r in results.values():
+        assert 0.0 <= r["retrieval"]["top1"] <= r["retrieval"]["within_voxel"] <= 1.0
+        assert r["retrieval"]["queries"] > 0 and 0.0 <= r["probe"]["miou"] <= 1.0
+    assert results["random init seed 0"]["retrieval"] != results["random init seed 1"]["retrieval"]
+    assert read_json(tmp_path / "out" / "csc_metrics.json").keys() == results.keys()
+    tables = (tmp_path / "out" / "csc_tables.md").read_text()
+    assert "| random init | 2 |" in tables and "| pointcontrast seed 0 |" in tables

@@ -65,3 +65,19 @@ def test_items_are_reproducible_rigid_copies_of_the_world_with_close_matches(sca
     assert gaps.max() <= data.match_radius + 1e-6
     data.set_epoch(1)
     assert not np.array_equal(data[0].points[0], item.points[0])  # a fresh augmentation each epoch
+
+
+def test_frame_labels_are_the_nearest_labelled_voxel_within_one_voxel(scans):
+    from priors3d.data.pairs import frame_labels
+
+    scan = scans[0]
+    points = scan.frame_points(0).astype(np.float64)
+    labels = frame_labels(scan, 0)
+    assert labels.shape == (len(points),) and labels.dtype == np.int64
+    assert (labels > 0).mean() > 0.9  # frame points lie on the labelled surface
+    labelled = np.argwhere(scan.semantic > 0)
+    centres = scan.grid.index_centers(labelled)
+    for p in np.linspace(0, len(points) - 1, 20).astype(int):
+        d = np.linalg.norm(centres - points[p], axis=1)
+        expected = scan.semantic[tuple(labelled[d.argmin()])] if d.min() <= scan.grid.voxel_size else 0
+        assert labels[p] == expected

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,8 +217,10 @@ def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_
     from priors3d.train.revealnet import VARIANTS
 
     steps = rep._model_steps(tmp_path, True, tmp_path / "data")
-    assert [s.name for s in steps] == ["train enet", "train sis", "eval sis", "train revealnet", "eval revealnet"]
+    assert [s.name for s in steps] == ["train enet", "train sis", "eval sis", "train revealnet", "eval revealnet",
+                                       "train csc", "eval csc"]
     outputs = {s.name: {p.name for p in s.outputs} for s in steps}
+    assert outputs["train csc"] == {"csc_csc.pt", "csc_pointcontrast.pt"}
     assert outputs["train revealnet"] == ({f"revealnet_{v}.pt" for v in VARIANTS} | {"revealnet_revealnet_seed1.pt"}
                                           | {"scene_completion.pt", "shape_completion.pt"})
     assert rep.REVEALNET_REPEAT_SEEDS == (1,)
@@ -231,3 +234,18 @@ def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_
     assert {args[0] for _, args, _ in started} == {"revealnet", "completion"} and len(started) == len(VARIANTS) + 3
     assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_claims.json", "revealnet_tables.md"}
     assert rep._result_parameters(tmp_path, tmp_path / "data")["REVEALNET_RESULTS_DIR"].endswith("revealnet")
+
+
+def test_the_main_job_pre_trains_through_the_command_line_and_scores_the_features(tmp_path):
+    from priors3d.io import read_json
+
+    sample = Path(__file__).resolve().parents[2] / "data_small" / "scans"
+    train, score = rep._csc_steps(tmp_path, "quick", sample, tmp_path / "models")
+    train.run(False)  # two `python -m priors3d train csc` processes
+    assert all(p.exists() for p in train.outputs)
+    for variant in ("csc", "pointcontrast"):
+        log = (tmp_path / "models" / f"csc_{variant}_train.log").read_text()
+        assert f"pre-training {variant}: 6 steps" in log
+    score.run(False)
+    metrics = read_json(tmp_path / "csc" / "csc_metrics.json")
+    assert set(metrics) == {"random init seed 0", "random init seed 1", "csc seed 0", "pointcontrast seed 0"}

@@ -5,6 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from priors3d.nn import sparse
 from priors3d.nn.sparse import (CoordinateIndex, SparseBatchNorm, SparseConv3d, SparseConvTranspose3d, SparseReLU,
                                 SparseTensor, SubmanifoldConv3d, coordinate_keys, global_pool, voxelize)
 
@@ -40,19 +41,24 @@ def random_coords(n: int, generator) -> torch.Tensor:
                       torch.randint(-40, 40, (n, 3), generator=generator)], dim=1)
 
 
-def test_coordinate_index_finds_every_row_and_nothing_else():
+@pytest.mark.parametrize("dense_cells", [sparse.DENSE_TABLE_CELLS, 0], ids=["dense table", "binary search"])
+def test_coordinate_index_finds_every_row_and_nothing_else(monkeypatch, dense_cells):
+    monkeypatch.setattr(sparse, "DENSE_TABLE_CELLS", dense_cells)
     g = torch.Generator().manual_seed(1)
     coords = torch.unique(random_coords(300, g), dim=0)
     coords = coords[torch.randperm(len(coords), generator=g)]  # rows in no particular order
     index = CoordinateIndex(coords)
+    assert (index.table is not None) == (dense_cells > 0)
     table = {tuple(c.tolist()): i for i, c in enumerate(coords)}
-    queries = torch.cat([coords, random_coords(200, g)])
+    queries = torch.cat([coords, random_coords(200, g), coords + 100])  # the last ones outside the box
     expected = torch.tensor([table.get(tuple(q.tolist()), -1) for q in queries])
     assert torch.equal(index.lookup(queries), expected)
     assert len(torch.unique(coordinate_keys(coords))) == len(coords)
 
 
-def test_coordinates_out_of_range_and_duplicates_are_refused():
+@pytest.mark.parametrize("dense_cells", [sparse.DENSE_TABLE_CELLS, 0], ids=["dense table", "binary search"])
+def test_coordinates_out_of_range_and_duplicates_are_refused(monkeypatch, dense_cells):
+    monkeypatch.setattr(sparse, "DENSE_TABLE_CELLS", dense_cells)
     with pytest.raises(ValueError, match="coords span"):
         coordinate_keys(torch.tensor([[0, 1 << 17, 0, 0]]))
     with pytest.raises(ValueError, match="batch"):

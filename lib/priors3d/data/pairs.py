@@ -32,7 +32,7 @@ from ..validation import check_positive
 from .prepare import MIN_OVERLAP, FramePair, frame_point_spacing, scan_frame_pairs
 from .scan import Scan
 
-__all__ = ["MATCH_RADIUS_SPACINGS", "MAX_TILT", "PairSample", "frame_colors", "random_view_transform",
+__all__ = ["MATCH_RADIUS_SPACINGS", "MAX_TILT", "PairSample", "frame_colors", "frame_labels", "random_view_transform",
            "match_points", "FramePairDataset"]
 
 #: Matching radius in point spacings (the public code: 1.5 voxels).
@@ -61,6 +61,11 @@ class PairSample:
     scan: str
     frames: tuple
 
+    def to(self, device) -> "PairSample":
+        """The sample itself: its arrays stay numpy and the model moves what it builds from them to its own
+        device (:func:`priors3d.models.csc.pair_views`); here so that trainers treat every item alike."""
+        return self
+
 
 def frame_colors(scan: Scan, n: int) -> np.ndarray:
     """(P_n, 3) uint8 colour of each point of frame ``n``'s cloud: the pixel of frame ``n`` it projects to
@@ -73,6 +78,22 @@ def frame_colors(scan: Scan, n: int) -> np.ndarray:
     cols = np.clip(np.floor(uv[:, 0] + 0.5), 0, width - 1).astype(np.int64)
     rows = np.clip(np.floor(uv[:, 1] + 0.5), 0, height - 1).astype(np.int64)
     return scan.color[n][rows, cols]
+
+
+def frame_labels(scan: Scan, n: int) -> np.ndarray:
+    """(P_n,) int64 semantic id of each point of frame ``n``'s cloud: the id of the nearest labelled voxel
+    centre of ``scan.semantic`` within one voxel size, 0 (void) where there is none. Pre-training never reads
+    labels; the linear probe of the pre-trained features does."""
+    points = scan.frame_points(n).astype(np.float64)
+    labelled = np.argwhere(scan.semantic > 0)
+    if len(points) == 0 or len(labelled) == 0:
+        return np.zeros(len(points), np.int64)
+    distance, nearest = cKDTree(scan.grid.index_centers(labelled)).query(
+        points, distance_upper_bound=float(scan.grid.voxel_size))
+    found = np.isfinite(distance)
+    labels = np.zeros(len(points), np.int64)
+    labels[found] = scan.semantic[tuple(labelled[nearest[found]].T)]
+    return labels
 
 
 def _rotation(axis: int, angle: float) -> np.ndarray:

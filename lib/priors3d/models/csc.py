@@ -85,29 +85,32 @@ class PairViews:
     world: torch.Tensor
 
 
-def pair_views(samples: list[PairSample], voxel_size: float, generator: torch.Generator) -> PairViews:
-    """Voxelise both views of every sample, and turn point matches into voxel matches (each view-0 voxel
-    keeps one of its points' matches, the one at a random position in a permutation drawn from
-    ``generator``)."""
+def pair_views(samples: list[PairSample], voxel_size: float, generator: torch.Generator,
+               device="cpu") -> PairViews:
+    """Voxelise both views of every sample on ``device``, and turn point matches into voxel matches (each
+    view-0 voxel keeps one of its points' matches, the one at a random position in a permutation drawn from
+    ``generator``, a CPU generator)."""
     views, inverses = [], []
     for v in range(2):
-        points = torch.from_numpy(np.concatenate([s.points[v] for s in samples]))
-        colors = torch.from_numpy(np.concatenate([s.colors[v] for s in samples]))
-        batch = torch.repeat_interleave(torch.arange(len(samples)), torch.tensor([len(s.points[v]) for s in samples]))
+        points = torch.from_numpy(np.concatenate([s.points[v] for s in samples])).to(device)
+        colors = torch.from_numpy(np.concatenate([s.colors[v] for s in samples])).to(device)
+        batch = torch.repeat_interleave(torch.arange(len(samples)),
+                                        torch.tensor([len(s.points[v]) for s in samples])).to(device)
         tensor, inverse = voxelize(points, voxel_size, colors, batch)
         views.append(tensor)
         inverses.append(inverse)
     offsets = [np.cumsum([0] + [len(s.points[v]) for s in samples]) for v in range(2)]
     point_matches = torch.from_numpy(np.concatenate(
-        [s.matches + [offsets[0][b], offsets[1][b]] for b, s in enumerate(samples)]).reshape(-1, 2))
+        [s.matches + [offsets[0][b], offsets[1][b]] for b, s in enumerate(samples)]).reshape(-1, 2)).to(device)
     voxel_matches = torch.stack([inverses[0][point_matches[:, 0]], inverses[1][point_matches[:, 1]]], dim=1)
-    order = torch.randperm(len(voxel_matches), generator=generator)
+    order = torch.randperm(len(voxel_matches), generator=generator).to(device)
     shuffled = voxel_matches[order]
-    _, first = np.unique(shuffled[:, 0].numpy(), return_index=True)  # one match per view-0 voxel
-    world_points = torch.from_numpy(np.concatenate([s.world[0] for s in samples])).double()
+    _, first = np.unique(shuffled[:, 0].cpu().numpy(), return_index=True)  # one match per view-0 voxel
+    world_points = torch.from_numpy(np.concatenate([s.world[0] for s in samples])).to(device).double()
     counts = torch.bincount(inverses[0], minlength=len(views[0].coords)).double()
-    world = torch.zeros(len(views[0].coords), 3, dtype=torch.float64).index_add(0, inverses[0], world_points)
-    return PairViews(tuple(views), shuffled[torch.from_numpy(first)], (world / counts[:, None]).float())
+    world = torch.zeros(len(views[0].coords), 3, dtype=torch.float64, device=device).index_add(
+        0, inverses[0], world_points)
+    return PairViews(tuple(views), shuffled[torch.from_numpy(first).to(device)], (world / counts[:, None]).float())
 
 
 class ContrastiveSceneContexts(nn.Module):
@@ -146,7 +149,7 @@ class ContrastiveSceneContexts(nn.Module):
             raise ValueError(f"stage={stage!r} is not a stage; expected one of {STAGES}")
         samples = [samples] if isinstance(samples, PairSample) else list(samples)
         generator = torch.Generator().manual_seed(0) if generator is None else generator
-        batch = pair_views(samples, self.config.voxel_size, generator)
+        batch = pair_views(samples, self.config.voxel_size, generator, device=next(self.parameters()).device)
         out = [self.backbone(view)["out"] for view in batch.views]
         scene_of = batch.views[0].coords[batch.matches[:, 0], 0]
         terms = []

@@ -118,6 +118,9 @@ def point_info_nce(query: torch.Tensor, key: torch.Tensor, temperature: float = 
     check_int("partition_count", partition_count, 1)
     if partitions.shape != (n, n):
         raise ValueError(f"partitions must be ({n}, {n}), got {tuple(partitions.shape)}")
+    if n and int(partitions.max()) >= partition_count:
+        raise ValueError(f"partitions holds id {int(partitions.max())}, but partition_count={partition_count}: "
+                         f"expected ids -1 .. {partition_count - 1} (pass the count of the scheme that made them)")
     diagonal = torch.eye(n, dtype=torch.bool, device=query.device)
     losses = [F.cross_entropy(logits.masked_fill(~((partitions == p) | diagonal), float("-inf")), target)
               for p in range(partition_count)]

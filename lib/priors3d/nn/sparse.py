@@ -6,8 +6,9 @@ convolve only the occupied voxels. The pieces, each usable on its own:
 
 - :class:`SparseTensor`: integer voxel coordinates ``(N, 4)`` = (batch, x, y, z) and features ``(N, C)``.
 - :func:`voxelize`: points to a sparse tensor (features averaged per voxel) and the map back to points.
-- :func:`coordinate_keys` and :class:`CoordinateIndex`: each coordinate packed into one int64 and looked up
-  by binary search in the sorted keys (the role a hash table plays in MinkowskiEngine and spconv).
+- :func:`coordinate_keys` and :class:`CoordinateIndex`: each coordinate's row found in a dense table over
+  the bounding box, or, for a box too large for one, by binary search in the sorted packed keys (the role a
+  hash table plays in MinkowskiEngine and spconv).
 - Kernel maps: for each kernel offset, the pairs (input row, output row) it connects.
 - Convolutions as *gather -> matmul -> scatter* per kernel offset: :class:`SubmanifoldConv3d` (the output
   sites are the input sites), :class:`SparseConv3d` (stride 2: a 2 x 2 x 2 cell becomes one coarse site)
@@ -18,7 +19,7 @@ On its active set each layer equals the dense ``torch.nn.functional`` operation 
 at every empty voxel (tested in float64, forward and backward): ``conv3d`` with ``padding = k // 2`` for the
 submanifold convolution, ``conv3d`` with kernel 2 and stride 2, and ``conv_transpose3d`` with kernel 2 and
 stride 2. Within one kernel offset every output row receives at most one input row, so the scatter
-(``index_add``) never adds two values into one place: results do not depend on the number of threads.
+(``index_add_``) never adds two values into one place: results do not depend on the number of threads.
 
 Weights are stored as ``(K, C_in, C_out)``, one matrix per kernel offset, offsets ordered as the dense
 kernel's indices (x slowest, z fastest); ``dense_weight()`` gives the dense layer's weight.
@@ -37,7 +38,7 @@ from ..validation import check_int, check_positive
 
 __all__ = ["SparseTensor", "CoordinateIndex", "coordinate_keys", "voxelize", "kernel_offsets",
            "SubmanifoldConv3d", "SparseConv3d", "SparseConvTranspose3d", "SparseBatchNorm", "SparseReLU",
-           "global_pool", "AXIS_BITS"]
+           "global_pool", "AXIS_BITS", "DENSE_TABLE_CELLS"]
 
 #: Bits per spatial axis in a packed coordinate key: coordinates in [-2^17, 2^17) voxels (2.6 km at 2 cm);
 #: the batch index takes the remaining bits below the sign (up to 511 scans per batch).
@@ -65,21 +66,51 @@ def coordinate_keys(coords: torch.Tensor) -> torch.Tensor:
     return key
 
 
+#: Largest bounding box (cells) that :class:`CoordinateIndex` covers with a dense table (int64: 128 MB).
+DENSE_TABLE_CELLS = 1 << 24
+
+
 class CoordinateIndex:
-    """Row lookup in one set of unique coordinates: their keys sorted once, each query a binary search.
+    """Row lookup in one set of unique coordinates.
+
+    When the coordinates' bounding box (batch included) holds at most :data:`DENSE_TABLE_CELLS` cells, a
+    dense table over it holds each cell's row (-1 for an empty cell) and a query is one read; otherwise
+    the packed keys (:func:`coordinate_keys`) are sorted once and a query is a binary search.
 
     Args:
         coords: (N, 4) int64 unique coordinates.
     """
 
     def __init__(self, coords: torch.Tensor):
-        keys = coordinate_keys(coords)
+        keys = coordinate_keys(coords)  # validates the coordinates
+        self.table = None
+        if len(coords):
+            self.lower, upper = coords.min(0).values, coords.max(0).values
+            self.extent = upper - self.lower + 1
+            if int(torch.prod(self.extent.double())) <= DENSE_TABLE_CELLS:
+                cells = self._cells(coords)
+                self.table = torch.full((int(torch.prod(self.extent)),), -1, dtype=torch.int64, device=coords.device)
+                self.table[cells] = torch.arange(len(coords), device=coords.device)
+                if int((self.table >= 0).sum()) != len(coords):
+                    raise ValueError("coords must be unique (one row per voxel); merge duplicates first, e.g. with "
+                                     "voxelize")
+                return
         self.sorted_keys, self.order = torch.sort(keys)
         if len(keys) > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any()):
             raise ValueError("coords must be unique (one row per voxel); merge duplicates first, e.g. with voxelize")
 
+    def _cells(self, coords: torch.Tensor) -> torch.Tensor:
+        """Row-major cell number of (M, 4) coordinates inside the bounding box (others are clamped into it)."""
+        e = self.extent
+        local = torch.minimum((coords - self.lower).clamp(min=0), e - 1)
+        return ((local[:, 0] * e[1] + local[:, 1]) * e[2] + local[:, 2]) * e[3] + local[:, 3]
+
     def lookup(self, queries: torch.Tensor) -> torch.Tensor:
         """(M,) int64 row of each (M, 4) query coordinate, -1 where it is not in the set."""
+        if self.table is not None:
+            local = queries - self.lower
+            inside = ((local >= 0) & (local < self.extent)).all(dim=1)
+            return torch.where(inside, self.table[self._cells(queries)], -1)
         keys = coordinate_keys(queries)
         if len(self.sorted_keys) == 0:
             return torch.full_like(keys, -1)
@@ -186,11 +217,14 @@ def _init_weight(weight: torch.Tensor) -> None:
 
 def _convolve(feats: torch.Tensor, weight: torch.Tensor, pairs: list, rows_out: int) -> torch.Tensor:
     """Sum over kernel offsets k of ``feats[in_k] @ weight[k]`` scattered to rows ``out_k``:
-    feats (N_in, C_in), weight (K, C_in, C_out), pairs K (in_k, out_k) int64 row pairs -> (rows_out, C_out)."""
+    feats (N_in, C_in), weight (K, C_in, C_out), pairs K (in_k, out_k) int64 row pairs, or None for an
+    offset that maps every row onto itself (the centre of a submanifold kernel) -> (rows_out, C_out)."""
     out = feats.new_zeros((rows_out, weight.shape[2]))
-    for k, (rows_in, rows_to) in enumerate(pairs):
-        if len(rows_in):
-            out = out.index_add(0, rows_to, feats[rows_in] @ weight[k])
+    for k, pair in enumerate(pairs):
+        if pair is None:
+            out = out + feats @ weight[k]
+        elif len(pair[0]):
+            out.index_add_(0, pair[1], torch.index_select(feats, 0, pair[0]) @ weight[k])
     return out
 
 
@@ -238,12 +272,17 @@ class SubmanifoldConv3d(_SparseConvBase):
         self._check(x)
         key = ("submanifold", self.kernel)
         if key not in x.cache:
+            # Offset -d connects the same sites as +d the other way round: look up half of the offsets, mirror
+            # the rest (offset k's mirror is K - 1 - k in kernel_offsets' order); the centre maps rows to rows.
             rows = torch.arange(len(x.coords), device=x.coords.device)
-            pairs = []
-            for offset in kernel_offsets(self.kernel).to(x.coords.device):
-                found = x.index.lookup(x.coords + torch.cat([offset.new_zeros(1), offset]))
+            offsets = kernel_offsets(self.kernel).to(x.coords.device)
+            count = len(offsets)
+            pairs = [None] * count
+            for k in range(count // 2):
+                found = x.index.lookup(x.coords + torch.cat([offsets.new_zeros(1), offsets[k]]))
                 hit = found >= 0
-                pairs.append((found[hit], rows[hit]))
+                pairs[k] = (found[hit], rows[hit])
+                pairs[count - 1 - k] = (rows[hit], found[hit])
             x.cache[key] = pairs
         return x.with_feats(self._finish(_convolve(x.feats, self.weight, x.cache[key], len(x.coords))))
 

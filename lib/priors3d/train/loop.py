@@ -19,7 +19,7 @@ Every trainer (the 2D encoder, 3D-SIS, the implicit SDF of lesson 01, and the mo
   ``overwrite=True``: it may hold hours of training.
 
 The learning-rate schedules are small callables ``step -> lr`` with a ``to_dict()`` for the run's
-configuration: :class:`ConstantThenDecay`, :class:`WarmupCosine`, :class:`Cosine`.
+configuration: :class:`ConstantThenDecay`, :class:`WarmupCosine`, :class:`Cosine`, :class:`StepDecay`.
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ from ..validation import check_int
 from ..io import write_json
 from .checkpoint import load_checkpoint, save_checkpoint
 
-__all__ = ["Stage", "stages_from_steps", "stage_of", "ConstantThenDecay", "WarmupCosine", "Cosine", "TrainingResult",
+__all__ = ["Stage", "stages_from_steps", "stage_of", "ConstantThenDecay", "WarmupCosine", "Cosine", "StepDecay",
+           "TrainingResult",
            "CheckpointExistsError", "check_checkpoint_free", "dataset_item", "run_training",
            "write_training_summary"]
 
@@ -129,6 +130,27 @@ class Cosine:
 
     def to_dict(self) -> dict:
         return {"schedule": "cosine", "lr": self.lr, "total": self.total, "lr_min": self.lr_min}
+
+
+@dataclass(frozen=True)
+class StepDecay:
+    """``lr * gamma ** (step // every)``: an exponential decay applied every ``every`` steps (the CSC
+    pre-training's ``ExponentialLR(0.99)`` stepped every 1000 iterations)."""
+
+    lr: float
+    gamma: float
+    every: int
+
+    def __post_init__(self):
+        check_int("every", self.every, 1)
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma={self.gamma!r}; expected a factor in (0, 1]")
+
+    def __call__(self, step: int) -> float:
+        return self.lr * self.gamma ** (step // self.every)
+
+    def to_dict(self) -> dict:
+        return {"schedule": "step_decay", "lr": self.lr, "gamma": self.gamma, "every": self.every}
 
 
 def dataset_item(dataset, position: int, seed: int):
