@@ -68,12 +68,12 @@ def scene_context_partitions(xyz: torch.Tensor, scheme: str = "angular", partiti
     if xyz.ndim != 2 or xyz.shape[1] != 3 or not xyz.is_floating_point():
         raise ValueError(f"xyz must be an (N, 3) float tensor, got {tuple(xyz.shape)} {xyz.dtype}")
     p = num_partitions(scheme, partitions)
-    rel = xyz[None, :, :] - xyz[:, None, :]  # rel[i, k] = x_k - x_i
-    distance = torch.sqrt((rel ** 2).sum(-1))  # Eq. 5.1
+    dx, dy, dz = (xyz[None, :, a] - xyz[:, None, a] for a in range(3))  # (N, N) each: x_k - x_i
+    distance = torch.sqrt(dx * dx + dy * dy + dz * dz)  # Eq. 5.1
     if scheme == "angular":
         check_positive("radius", radius)
         bins = 4 if p == 8 else p
-        azimuth = torch.remainder(torch.atan2(rel[..., 1], rel[..., 0]), 2 * math.pi)  # Eq. 5.2, in [0, 2 pi)
+        azimuth = torch.remainder(torch.atan2(dy, dx), 2 * math.pi)  # Eq. 5.2, in [0, 2 pi)
         part = torch.clamp((azimuth * (bins / (2 * math.pi))).long(), max=bins - 1)
         if p == 8:
             part = part + bins * (distance >= radius).long()
@@ -83,8 +83,8 @@ def scene_context_partitions(xyz: torch.Tensor, scheme: str = "angular", partiti
         check_positive("outer", outer)
         if not inner < outer:
             raise ValueError(f"inner={inner} must be below outer={outer}")
-        part = 2 * (distance > outer).long() + (rel[..., 2] < 0).long()
-        excluded = (distance <= inner) | (rel[..., 2] == 0)
+        part = 2 * (distance > outer).long() + (dz < 0).long()
+        excluded = (distance <= inner) | (dz == 0)
     excluded |= torch.eye(len(xyz), dtype=torch.bool, device=xyz.device)
     return torch.where(excluded, torch.full_like(part, -1), part)
 
@@ -121,7 +121,13 @@ def point_info_nce(query: torch.Tensor, key: torch.Tensor, temperature: float = 
     if n and int(partitions.max()) >= partition_count:
         raise ValueError(f"partitions holds id {int(partitions.max())}, but partition_count={partition_count}: "
                          f"expected ids -1 .. {partition_count - 1} (pass the count of the scheme that made them)")
-    diagonal = torch.eye(n, dtype=torch.bool, device=query.device)
-    losses = [F.cross_entropy(logits.masked_fill(~((partitions == p) | diagonal), float("-inf")), target)
-              for p in range(partition_count)]
-    return torch.stack(losses).mean()
+    # All P softmaxes in one pass over the N x N scores: each anchor's exponentials (shifted by its row's
+    # largest score, for stability) are summed per partition with one scatter, and every partition's
+    # denominator gets the positive's term; -1 entries (and the diagonal) go to a discarded extra bin.
+    shift = logits.detach().amax(dim=1, keepdim=True)
+    scaled = torch.exp(logits - shift)
+    bins = torch.where(partitions >= 0, partitions, partition_count).fill_diagonal_(partition_count)
+    sums = scaled.new_zeros((n, partition_count + 1)).scatter_add_(1, bins, scaled)[:, :partition_count]
+    positive = logits.diagonal()[:, None]
+    denominators = sums + torch.exp(positive - shift)
+    return (torch.log(denominators) + shift - positive).mean()
