@@ -8,7 +8,7 @@ KERNEL := priors3d
 STAMP := $(VENV)/.priors3d-installed
 RESULTS ?= results
 
-.PHONY: setup check test unit notebooks nbval reproduce lab student bench clean-results system-libs kernel
+.PHONY: setup check test unit notebooks nbval reproduce lab student bench bench-deps clean-results system-libs kernel
 
 setup: system-libs $(STAMP) kernel
 
@@ -61,11 +61,18 @@ nbval: setup
 	PRIORS3D_QUICK=1 $(PY) -m pytest --nbval-lax --nbval-cell-timeout=300 -p no:cacheprovider notebooks/
 
 # The main job: the whole pipeline, resumable (a second run skips finished, valid steps).
-reproduce: setup
+reproduce: setup bench-deps
 	$(PY) -m priors3d reproduce --out $(RESULTS)
 
-bench: setup
+# spconv, for the sparse-convolution benchmark only (pyproject's "bench" extra); without it the benchmark
+# times priors3d alone.
+bench-deps: setup
+	@$(PY) -c "import spconv" 2>/dev/null || $(PY) -m pip install -q -e ".[bench]" || \
+	  echo "spconv did not install: bench sparse will time priors3d alone"
+
+bench: setup bench-deps
 	$(PY) -m priors3d bench fusion
+	$(PY) -m priors3d bench sparse
 
 student: setup
 	$(PY) -m priors3d student --out student
