@@ -7,7 +7,8 @@ import torch.nn.functional as F
 
 from priors3d.nn import sparse
 from priors3d.nn.sparse import (CoordinateIndex, SparseBatchNorm, SparseConv3d, SparseConvTranspose3d, SparseReLU,
-                                SparseTensor, SubmanifoldConv3d, coordinate_keys, global_pool, voxelize)
+                                SparseTensor, SubmanifoldConv3d, coordinate_keys, global_pool, kernel_offsets,
+                                voxelize)
 
 SHAPE = (10, 8, 6)  # even sizes: dense stride-2 convolutions drop an odd last layer
 
@@ -182,3 +183,43 @@ def test_layers_refuse_bad_arguments():
         SubmanifoldConv3d(3, 2)(random_sparse(2))
     with pytest.raises(ValueError, match="one level finer"):
         SparseConvTranspose3d(2, 2)(random_sparse(2), random_sparse(2))
+
+
+@pytest.mark.parametrize("dense_cells", [sparse.DENSE_TABLE_CELLS, 0], ids=["dense table", "binary search"])
+def test_neighbours_are_the_lookups_of_the_moved_sites(monkeypatch, dense_cells):
+    monkeypatch.setattr(sparse, "DENSE_TABLE_CELLS", dense_cells)
+    g = torch.Generator().manual_seed(4)
+    coords = torch.unique(random_coords(400, g), dim=0)
+    index = CoordinateIndex(coords)
+    offsets = torch.cat([kernel_offsets(5), torch.tensor([[3, 0, -7]])])  # the last one beyond the table's margin
+    found = index.neighbours(offsets)
+    expected = torch.stack([index.lookup(coords + torch.cat([torch.zeros(1, dtype=torch.int64), o])) for o in offsets])
+    assert found.shape == (len(offsets), len(coords)) and torch.equal(found, expected)
+    assert (found >= 0).sum() > len(coords)  # the sites do have neighbours, not just themselves
+
+
+def test_sparse_benchmark_and_cli_on_a_sample_scan(tmp_path, capsys):
+    import importlib.util
+    import json
+    import shutil
+    from pathlib import Path
+
+    from priors3d.bench.sparse import run_sparse_benchmark
+    from priors3d.cli import main
+
+    sample = Path(__file__).resolve().parents[2] / "data_small" / "scans" / "train"
+    (tmp_path / "test").mkdir()
+    for suffix in (".npz", ".json"):
+        shutil.copy(sorted(sample.glob("*.npz"))[0].with_suffix(suffix), tmp_path / "test")
+    result = run_sparse_benchmark(data_dir=tmp_path, channels=4, voxel_size=0.08, rounds=1)
+    assert result["settings"]["voxels"] > 100 and result["seconds"]["priors3d_cached_map"] > 0
+    if importlib.util.find_spec("spconv") is not None:  # installed by `make bench-deps`
+        assert result["max_abs_difference"] < 1e-5 and set(result["ratios"]) == {"with_map", "cached_map"}
+    else:
+        assert result["ratios"] == {} and result["spconv_backward"] == "spconv not installed"
+    out = tmp_path / "sparse.json"
+    assert main(["bench", "sparse", "--data-dir", str(tmp_path), "--channels", "4", "--rounds", "1",
+                 "--json", str(out)]) == 0
+    assert "kernel map reused" in capsys.readouterr().out
+    assert json.loads(out.read_text())["settings"]["channels"] == 4
+    assert main(["bench", "sparse", "--data-dir", str(tmp_path), "--rounds", "0"]) == 2

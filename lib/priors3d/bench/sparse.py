@@ -21,9 +21,11 @@ spconv is a benchmark-only dependency (``pip install spconv==2.3.8``); without i
 from __future__ import annotations
 
 import contextlib
-import io
 import logging
+import os
+import sys
 import time
+import warnings
 
 import torch
 
@@ -34,13 +36,36 @@ __all__ = ["run_sparse_benchmark"]
 
 
 def _spconv():
-    """spconv.pytorch, or None when it is not installed (its import logs a torch.fx notice, silenced)."""
+    """spconv.pytorch, or None when it is not installed (its import's torch.fx notice and deprecation warning
+    are silenced)."""
     logging.getLogger("torch.fx._symbolic_trace").setLevel(logging.ERROR)
     try:
-        import spconv.pytorch as spconv
+        with warnings.catch_warnings():  # its build helper calls a locale function deprecated in Python 3.11
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import spconv.pytorch as spconv
     except ImportError:
         return None
     return spconv
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Discard what is written to the process's standard output and error (file descriptors 1 and 2, which
+    compiled code writes to as well) inside the block."""
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    saved = [os.dup(fd) for fd in (1, 2)]
+    with open(os.devnull, "w") as devnull:
+        for fd in (1, 2):
+            os.dup2(devnull.fileno(), fd)
+        try:
+            yield
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                stream.flush()
+            for fd, copy in zip((1, 2), saved):
+                os.dup2(copy, fd)
+                os.close(copy)
 
 
 def _best(fn, rounds: list) -> None:
@@ -104,7 +129,7 @@ def _run(data_dir, channels, voxel_size, rounds, threads, seed) -> dict:
     if spconv is not None:
         try:
             grad_in = feats.clone().requires_grad_(True)
-            with contextlib.redirect_stdout(io.StringIO()):  # spconv prints its failing call's tensors
+            with _quiet():  # spconv prints its failing call's tensors
                 sconv(spconv.SparseConvTensor(grad_in, coords.int(), shape, 1)).features.square().sum().backward()
             result["spconv_backward"] = "ran"
         except Exception as exc:  # spconv 2.3.8's CPU backward raises; record what it says

@@ -38,7 +38,7 @@ from ..validation import check_int, check_positive
 
 __all__ = ["SparseTensor", "CoordinateIndex", "coordinate_keys", "voxelize", "kernel_offsets",
            "SubmanifoldConv3d", "SparseConv3d", "SparseConvTranspose3d", "SparseBatchNorm", "SparseReLU",
-           "global_pool", "AXIS_BITS", "DENSE_TABLE_CELLS"]
+           "global_pool", "AXIS_BITS", "DENSE_TABLE_CELLS", "TABLE_MARGIN"]
 
 #: Bits per spatial axis in a packed coordinate key: coordinates in [-2^17, 2^17) voxels (2.6 km at 2 cm);
 #: the batch index takes the remaining bits below the sign (up to 511 scans per batch).
@@ -68,14 +68,18 @@ def coordinate_keys(coords: torch.Tensor) -> torch.Tensor:
 
 #: Largest bounding box (cells) that :class:`CoordinateIndex` covers with a dense table (int64: 128 MB).
 DENSE_TABLE_CELLS = 1 << 24
+#: Empty cells the dense table keeps around the box on each spatial side, so that the neighbours of every
+#: site within this many voxels per axis are one read each (:meth:`CoordinateIndex.neighbours`).
+TABLE_MARGIN = 2
 
 
 class CoordinateIndex:
     """Row lookup in one set of unique coordinates.
 
-    When the coordinates' bounding box (batch included) holds at most :data:`DENSE_TABLE_CELLS` cells, a
-    dense table over it holds each cell's row (-1 for an empty cell) and a query is one read; otherwise
-    the packed keys (:func:`coordinate_keys`) are sorted once and a query is a binary search.
+    When the coordinates' bounding box (batch included, widened by :data:`TABLE_MARGIN` voxels on each
+    spatial side) holds at most :data:`DENSE_TABLE_CELLS` cells, a dense table over it holds each cell's row
+    (-1 for an empty cell) and a query is one read; otherwise the packed keys (:func:`coordinate_keys`) are
+    sorted once and a query is a binary search.
 
     Args:
         coords: (N, 4) int64 unique coordinates.
@@ -83,14 +87,16 @@ class CoordinateIndex:
 
     def __init__(self, coords: torch.Tensor):
         keys = coordinate_keys(coords)  # validates the coordinates
+        self.coords = coords
         self.table = None
         if len(coords):
-            self.lower, upper = coords.min(0).values, coords.max(0).values
-            self.extent = upper - self.lower + 1
+            margin = torch.tensor([0, TABLE_MARGIN, TABLE_MARGIN, TABLE_MARGIN], device=coords.device)
+            self.lower = coords.min(0).values - margin
+            self.extent = coords.max(0).values + margin - self.lower + 1
             if int(torch.prod(self.extent.double())) <= DENSE_TABLE_CELLS:
-                cells = self._cells(coords)
+                self.cells = self._cells(coords)
                 self.table = torch.full((int(torch.prod(self.extent)),), -1, dtype=torch.int64, device=coords.device)
-                self.table[cells] = torch.arange(len(coords), device=coords.device)
+                self.table[self.cells] = torch.arange(len(coords), device=coords.device)
                 if int((self.table >= 0).sum()) != len(coords):
                     raise ValueError("coords must be unique (one row per voxel); merge duplicates first, e.g. with "
                                      "voxelize")
@@ -100,7 +106,7 @@ class CoordinateIndex:
             raise ValueError("coords must be unique (one row per voxel); merge duplicates first, e.g. with voxelize")
 
     def _cells(self, coords: torch.Tensor) -> torch.Tensor:
-        """Row-major cell number of (M, 4) coordinates inside the bounding box (others are clamped into it)."""
+        """Row-major cell number of (M, 4) coordinates inside the table's box (others are clamped into it)."""
         e = self.extent
         local = torch.minimum((coords - self.lower).clamp(min=0), e - 1)
         return ((local[:, 0] * e[1] + local[:, 1]) * e[2] + local[:, 2]) * e[3] + local[:, 3]
@@ -116,6 +122,18 @@ class CoordinateIndex:
             return torch.full_like(keys, -1)
         at = torch.searchsorted(self.sorted_keys, keys).clamp(max=len(self.sorted_keys) - 1)
         return torch.where(self.sorted_keys[at] == keys, self.order[at], torch.full_like(keys, -1))
+
+    def neighbours(self, offsets: torch.Tensor) -> torch.Tensor:
+        """(K, N) row of each indexed site moved by each of the (K, 3) spatial offsets, -1 where empty: with the
+        dense table and offsets within :data:`TABLE_MARGIN`, one addition of a cell offset and one read."""
+        if self.table is not None and (len(offsets) == 0 or int(offsets.abs().max()) <= TABLE_MARGIN):
+            e = self.extent
+            step = (offsets[:, 0] * e[2] + offsets[:, 1]) * e[3] + offsets[:, 2]
+            return self.table[self.cells[None, :] + step[:, None]]
+        pad = offsets.new_zeros((len(offsets), 1))
+        moves = torch.cat([pad, offsets], dim=1)
+        return torch.stack([self.lookup(self.coords + move) for move in moves]) if len(offsets) else \
+            torch.zeros((0, len(self.coords)), dtype=torch.int64, device=self.coords.device)
 
 
 @dataclass(eq=False)
@@ -274,15 +292,14 @@ class SubmanifoldConv3d(_SparseConvBase):
         if key not in x.cache:
             # Offset -d connects the same sites as +d the other way round: look up half of the offsets, mirror
             # the rest (offset k's mirror is K - 1 - k in kernel_offsets' order); the centre maps rows to rows.
-            rows = torch.arange(len(x.coords), device=x.coords.device)
             offsets = kernel_offsets(self.kernel).to(x.coords.device)
             count = len(offsets)
             pairs = [None] * count
+            found = x.index.neighbours(offsets[:count // 2])
             for k in range(count // 2):
-                found = x.index.lookup(x.coords + torch.cat([offsets.new_zeros(1), offsets[k]]))
-                hit = found >= 0
-                pairs[k] = (found[hit], rows[hit])
-                pairs[count - 1 - k] = (rows[hit], found[hit])
+                hit = torch.nonzero(found[k] >= 0).squeeze(1)
+                pairs[k] = (found[k].index_select(0, hit), hit)
+                pairs[count - 1 - k] = (hit, pairs[k][0])
             x.cache[key] = pairs
         return x.with_feats(self._finish(_convolve(x.feats, self.weight, x.cache[key], len(x.coords))))
 
