@@ -1,6 +1,7 @@
-"""What the trainers of chunk-fed 3D networks share (3D-SIS, RevealNet and the completion baselines): their
-recipe, a freshly seeded detector with its colour encoder, the recipe's optimiser, and training on a stream
-of random chunks with :func:`priors3d.train.loop.run_training`.
+"""What the trainers of 3D networks fed by a stream of dataset items share (3D-SIS, RevealNet and the
+completion baselines on random chunks; the CSC pre-training on frame pairs): their recipe, a freshly seeded
+detector with its colour encoder, the recipe's optimiser, and training on the stream with
+:func:`priors3d.train.loop.run_training`.
 
 Step ``t`` reads items ``t * B .. t * B + B - 1`` of the chunk stream (:func:`~priors3d.train.loop.dataset_item`)
 and samples anchors, RoIs and masks with a generator seeded by ``(seed, t)``, so a resumed run equals an
@@ -99,8 +100,8 @@ def make_optimizer(model: torch.nn.Module, recipe) -> torch.optim.Optimizer:
 
 def train_on_chunks(model, dataset, recipe: Recipe, *, stages, seed: int, device, kind: str, config: dict, checkpoint,
                     resume: bool, overwrite: bool, progress: bool, desc: str) -> TrainingResult:
-    """Train a detector (``model.losses(samples, stage, generator=...)``) on ``recipe.batch_size`` chunks of
-    ``dataset`` per step, with the recipe's optimiser, schedule (``recipe.schedule()``) and
+    """Train a model (``model.losses(samples, stage, generator=...)``) on ``recipe.batch_size`` items (chunks,
+    frame pairs) of ``dataset`` per step, each item's ``.to(device)`` first, with the recipe's optimiser, schedule (``recipe.schedule()``) and
     ``checkpoint_every``; the other arguments go to :func:`~priors3d.train.loop.run_training`."""
 
     def batch(step: int):
