@@ -342,10 +342,7 @@ def _eval_csc(args) -> int:
     from .train.csc import RECIPES, VARIANTS, evaluate_pretraining, readout_tables
 
     variants = list(VARIANTS) if args.variant == "all" else args.variant.split(",")
-    try:
-        for v in variants:
-            if v not in VARIANTS:
-                raise ValueError(f"--variant={v!r}; expected 'all' or a comma-separated list of {list(VARIANTS)}")
+    try:  # evaluate_pretraining names an unknown variant
         if args.preset not in RECIPES:
             raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
         results = evaluate_pretraining(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),

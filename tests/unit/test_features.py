@@ -1,7 +1,6 @@
 """Read-outs of frozen features: correspondence retrieval (top-1 and within one voxel), the linear probe,
 and the batch-statistics embedding that leaves the backbone untouched."""
 
-import numpy as np
 import pytest
 import torch
 

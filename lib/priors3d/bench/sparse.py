@@ -68,7 +68,8 @@ def _quiet():
                 os.close(copy)
 
 
-def _best(fn, rounds: list) -> None:
+def _time_into(fn, rounds: list) -> None:
+    """Run ``fn`` once and append its wall time (seconds) to ``rounds``."""
     start = time.perf_counter()
     fn()
     rounds.append(time.perf_counter() - start)
@@ -118,13 +119,13 @@ def _run(data_dir, channels, voxel_size, rounds, threads, seed) -> dict:
         seconds |= {"spconv_with_map": [], "spconv_cached_map": []}
     for _ in range(rounds):
         with torch.no_grad():
-            _best(lambda: conv(SparseTensor(coords, feats)), seconds["priors3d_with_map"])
-            _best(lambda: conv(cached), seconds["priors3d_cached_map"])
+            _time_into(lambda: conv(SparseTensor(coords, feats)), seconds["priors3d_with_map"])
+            _time_into(lambda: conv(cached), seconds["priors3d_cached_map"])
             if spconv is not None:
-                _best(lambda: sconv(spconv.SparseConvTensor(feats, coords.int(), shape, 1)), seconds["spconv_with_map"])
-                _best(lambda: sconv(reference.replace_feature(feats)), seconds["spconv_cached_map"])
+                _time_into(lambda: sconv(spconv.SparseConvTensor(feats, coords.int(), shape, 1)), seconds["spconv_with_map"])
+                _time_into(lambda: sconv(reference.replace_feature(feats)), seconds["spconv_cached_map"])
         grad_in = feats.clone().requires_grad_(True)
-        _best(lambda: conv(cached.with_feats(grad_in)).feats.square().sum().backward(),
+        _time_into(lambda: conv(cached.with_feats(grad_in)).feats.square().sum().backward(),
               seconds["priors3d_forward_backward"])
     if spconv is not None:
         try:

@@ -20,13 +20,13 @@ linear probe of the semantic classes (:mod:`priors3d.eval.features`).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from ..classes import CLASSES
 from ..data.datasets import load_split
@@ -227,8 +227,8 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     frames of every ``split`` scan. Writes ``<out_dir>/csc_metrics.json`` (per row) and ``csc_tables.md``
     (per row and the mean and spread of each method over its seeds); returns the per-row dict.
     """
-    from tqdm.auto import tqdm
-
+    for variant in variants:  # before minutes of loading
+        _check_variant(variant)
     models_dir, out = Path(models_dir), Path(out_dir)
     held_out = load_split(data_dir, split, limit=limit_scans)
     train_scans = load_split(data_dir, "train", limit=min(probe_scans, limit_scans or probe_scans))
@@ -238,7 +238,6 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     test_views = probe_views(held_out, probe_frames, voxel_size, seed=2)
     rows = [(f"random init seed {k}", "random init", lambda k=k: new_model("csc", voxel_size, k)) for k in random_seeds]
     for variant in variants:
-        _check_variant(variant)
         for n in num_matches:
             for t in temperatures:
                 method = variant + ("" if n is None else f" n={n}") + ("" if t is None else f" t={t:g}")
