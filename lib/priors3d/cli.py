@@ -208,7 +208,8 @@ def _train_enet(args) -> int:
     defaults = {k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None}
     try:
         m = train_enet(args.data_dir, args.out, batch_size=args.batch_size, seed=args.seed, resume=args.resume,
-                       overwrite=args.force, progress=not args.no_progress, **defaults)
+                       overwrite=args.force, progress=not args.no_progress, device=_training_device(args.device),
+                       **defaults)
     except ValueError as exc:  # bad arguments, a missing dataset, a checkpoint of another run
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -216,11 +217,9 @@ def _train_enet(args) -> int:
     def pct(v):
         return "-" if v is None else f"{100 * v:.1f}"
 
-    print(f"2D encoder: {m['steps']} steps (resumed from {m['resumed_from']}) in {m['seconds']['total']:.0f} s; "
-          f"val mIoU {pct(m['miou'])}, pixel accuracy {pct(m['pixel_accuracy'])} over {m['frames']} frames")
-    for name, iou in m["iou"].items():
-        print(f"  {name:<12}{pct(iou):>6}")
-    print(f"checkpoint {m['checkpoint']}")
+    _report(f"2D encoder: {m['steps']} steps (resumed from {m['resumed_from']}) in {m['seconds']['total']:.0f} s; "
+            f"val mIoU {pct(m['miou'])}, pixel accuracy {pct(m['pixel_accuracy'])} over {m['frames']} frames",
+            *(f"  {name:<12}{pct(iou):>6}" for name, iou in m["iou"].items()), f"checkpoint {m['checkpoint']}")
     return 0
 
 
@@ -254,6 +253,22 @@ def _device(name: str) -> str:
     return name
 
 
+def _training_device(name: str) -> str:
+    """``--device`` of a trainer; under torchrun it also joins the process group (one device per rank)."""
+    from .train.distributed import init_from_env
+
+    return init_from_env(_device(name))
+
+
+def _report(*lines) -> None:
+    """Print a trainer's result lines, once (on rank 0 when torchrun started several processes)."""
+    from .train.distributed import ranks
+
+    if ranks().is_main:
+        for line in lines:
+            print(line)
+
+
 def _train_variants(args, label: str, stages, recipes: dict, variants: dict, train, stage_times: bool) -> int:
     """``train sis`` / ``train revealnet``: each of ``--variant`` (or all) with ``--preset``'s recipe."""
     names = list(variants) if args.variant == "all" else [args.variant]
@@ -267,10 +282,10 @@ def _train_variants(args, label: str, stages, recipes: dict, variants: dict, tra
         for variant in names:
             s = train(_data_dir(args), args.out, variant=variant, recipe=recipe, enet_path=enet, seed=args.seed,
                       resume=args.resume, overwrite=args.force, progress=not args.no_progress,
-                      device=_device(args.device))
+                      device=_training_device(args.device))
             stages_text = f" ({', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items())})" if stage_times else ""
-            print(f"{label} {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
-                  f"{s['train_seconds']:.0f} s{stages_text} -> {s['checkpoint']}")
+            _report(f"{label} {variant}: {s['steps']} steps (resumed from {s['resumed_from']}) in "
+                    f"{s['train_seconds']:.0f} s{stages_text} -> {s['checkpoint']}")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -305,9 +320,9 @@ def _train_completion(args) -> int:
                 recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, (network,)))
             s = train_completion(_data_dir(args), args.out, network=network, recipe=recipe, seed=args.seed,
                                  resume=args.resume, overwrite=args.force, progress=not args.no_progress,
-                                 device=_device(args.device))
-            print(f"{network} completion: {s['steps']} steps (resumed from {s['resumed_from']}) in "
-                  f"{s['train_seconds']:.0f} s -> {s['checkpoint']}")
+                                 device=_training_device(args.device))
+            _report(f"{network} completion: {s['steps']} steps (resumed from {s['resumed_from']}) in "
+                    f"{s['train_seconds']:.0f} s -> {s['checkpoint']}")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -328,10 +343,10 @@ def _train_csc(args) -> int:
             s = train_csc(_data_dir(args), args.out, variant=variant, recipe=recipe, seed=args.seed,
                           num_matches=args.num_matches, temperature=args.temperature, resume=args.resume,
                           overwrite=args.force,
-                          progress=not args.no_progress, device=_device(args.device))
-            print(f"pre-training {variant}: {s['steps']} steps on {s['pairs']} frame pairs (resumed from "
-                  f"{s['resumed_from']}) in {s['train_seconds']:.0f} s, final PointInfoNCE "
-                  f"{s['final_losses'].get('loss_nce', float('nan')):.3f} -> {s['checkpoint']}")
+                          progress=not args.no_progress, device=_training_device(args.device))
+            _report(f"pre-training {variant}: {s['steps']} steps on {s['pairs']} frame pairs (resumed from "
+                    f"{s['resumed_from']}) in {s['train_seconds']:.0f} s, final PointInfoNCE "
+                    f"{s['final_losses'].get('loss_nce', float('nan')):.3f} -> {s['checkpoint']}")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -348,7 +363,8 @@ def _eval_csc(args) -> int:
         results = evaluate_pretraining(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),
                                        random_seeds=tuple(args.random_seeds), num_matches=tuple(args.num_matches),
                                        temperatures=tuple(args.temperatures), split=args.split,
-                                       min_overlap=RECIPES[args.preset].min_overlap, progress=not args.no_progress)
+                                       min_overlap=RECIPES[args.preset].min_overlap, progress=not args.no_progress,
+                                       device=_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -540,6 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     enet.add_argument("--resume", action="store_true", help="continue from --out/enet.pt if it exists")
     enet.add_argument("--force", action="store_true", help="replace an existing --out/enet.pt (a fresh run)")
     enet.add_argument("--no-progress", action="store_true", help="no progress bars")
+    enet.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
     enet.set_defaults(run=_train_enet)
 
     sis = train_sub.add_parser("sis", help="train 3D-SIS (Section 3.6: RPN, then classifier, then masks)")
@@ -598,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="also score runs trained with these temperatures (train csc --temperature T)")
     ecsc.add_argument("--split", default="val", choices=("val", "test"))
     ecsc.add_argument("--no-progress", action="store_true")
+    ecsc.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
     ecsc.set_defaults(run=_eval_csc)
 
     ev = sub.add_parser("eval-instances", help="instance AP@0.25/0.5 of benchmark-format prediction files")
@@ -622,4 +640,8 @@ def main(argv=None) -> int:
     if getattr(args, "voxel_size", None) is not None and args.voxel_size <= 0:
         print(f"error: --voxel-size={args.voxel_size} must be positive (metres)", file=sys.stderr)
         return 2
-    return args.run(args)
+    try:
+        return args.run(args)
+    finally:  # a trainer under torchrun joined a process group (only trainers import the module)
+        if "priors3d.train.distributed" in sys.modules:
+            sys.modules["priors3d.train.distributed"].shutdown()

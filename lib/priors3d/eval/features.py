@@ -29,14 +29,15 @@ __all__ = ["batch_statistics_embedding", "correspondence_retrieval", "linear_pro
 
 
 def batch_statistics_embedding(backbone: torch.nn.Module, output: str = "out") -> Callable[[SparseTensor], torch.Tensor]:
-    """``embed(view) -> (N, C)``: ``backbone(view)[output]`` without gradients, its BatchNorm layers in train
-    mode (each view normalised by its own statistics) on a copy, so the backbone's running statistics and
-    mode are left as they were."""
+    """``embed(view) -> (N, C)`` on the CPU: ``backbone(view)[output]`` without gradients, computed on the
+    backbone's device, its BatchNorm layers in train mode (each view normalised by its own statistics) on a
+    copy, so the backbone's running statistics and mode are left as they were."""
     net = copy.deepcopy(backbone).train()
+    device = next(net.parameters()).device
 
     @torch.no_grad()
     def embed(view: SparseTensor) -> torch.Tensor:
-        return net(view)[output]
+        return net(view.to(device))[output].cpu()
 
     return embed
 

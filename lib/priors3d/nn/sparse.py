@@ -164,6 +164,12 @@ class SparseTensor:
         """A tensor on the same coordinates (and cache) with other (N, C') features."""
         return SparseTensor(self.coords, feats, self.stride, self.cache)
 
+    def to(self, device) -> "SparseTensor":
+        """The tensor on ``device`` (itself when already there; the cache is rebuilt on the new device)."""
+        if self.coords.device == torch.device(device):
+            return self
+        return SparseTensor(self.coords.to(device), self.feats.to(device), self.stride)
+
     @property
     def index(self) -> CoordinateIndex:
         if "index" not in self.cache:

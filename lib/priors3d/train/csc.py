@@ -216,7 +216,7 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
                          random_seeds=(0, 1), num_matches=(None,), temperatures=(None,), split: str = "val",
                          probe_scans: int = 16, probe_frames: int = 8,
                          retrieval_pairs: int = 64, min_overlap: float = MIN_OVERLAP, progress: bool = True,
-                         limit_scans: int | None = None) -> dict:
+                         limit_scans: int | None = None, device="cpu") -> dict:
     """Score frozen features of pre-trained variants and of random initialisations on held-out scans.
 
     Rows: "random init seed k" for ``random_seeds``; "<variant> seed k" for each variant and seed whose
@@ -225,7 +225,8 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     ``min_overlap``); the probe
     trained on ``probe_frames`` frames of each of the first ``probe_scans`` train scans and scored on as many
     frames of every ``split`` scan. Writes ``<out_dir>/csc_metrics.json`` (per row) and ``csc_tables.md``
-    (per row and the mean and spread of each method over its seeds); returns the per-row dict.
+    (per row and the mean and spread of each method over its seeds); returns the per-row dict. ``device``:
+    where the networks embed the views (the probe and the scores run on the CPU).
     """
     for variant in variants:  # before minutes of loading
         _check_variant(variant)
@@ -236,7 +237,8 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     pair_data = retrieval_views(held_out, retrieval_pairs, voxel_size, min_overlap=min_overlap)
     train_views = probe_views(train_scans, probe_frames, voxel_size, seed=1)
     test_views = probe_views(held_out, probe_frames, voxel_size, seed=2)
-    rows = [(f"random init seed {k}", "random init", lambda k=k: new_model("csc", voxel_size, k)) for k in random_seeds]
+    rows = [(f"random init seed {k}", "random init", lambda k=k: new_model("csc", voxel_size, k, device=device))
+            for k in random_seeds]
     for variant in variants:
         for n in num_matches:
             for t in temperatures:
@@ -244,7 +246,7 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
                 for k in seeds:
                     path = checkpoint_path(models_dir, variant, k, n, t)
                     if path.exists():
-                        rows.append((f"{method} seed {k}", method, lambda p=path: load_csc(p)))
+                        rows.append((f"{method} seed {k}", method, lambda p=path: load_csc(p, device)))
     results = {}
     for name, method, make in tqdm(rows, desc="read-outs", disable=not progress):
         embed = batch_statistics_embedding(make().backbone)

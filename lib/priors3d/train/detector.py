@@ -5,7 +5,8 @@ detector with its colour encoder, the recipe's optimiser, and training on the st
 
 Step ``t`` reads items ``t * B .. t * B + B - 1`` of the chunk stream (:func:`~priors3d.train.loop.dataset_item`)
 and samples anchors, RoIs and masks with a generator seeded by ``(seed, t)``, so a resumed run equals an
-uninterrupted one.
+uninterrupted one. Under torchrun rank ``r`` of ``W`` reads items ``(t W + r) B ..`` and seeds its generator
+with the rank too (:mod:`priors3d.train.distributed`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import ClassVar
 import torch
 
 from ..validation import check_int
+from .distributed import item_positions, sampling_seed
 from .enet import load_enet
 from .loop import ConstantThenDecay, Stage, TrainingResult, dataset_item, run_training, stages_from_steps
 
@@ -101,14 +103,14 @@ def make_optimizer(model: torch.nn.Module, recipe) -> torch.optim.Optimizer:
 def train_on_chunks(model, dataset, recipe: Recipe, *, stages, seed: int, device, kind: str, config: dict, checkpoint,
                     resume: bool, overwrite: bool, progress: bool, desc: str) -> TrainingResult:
     """Train a model (``model.losses(samples, stage, generator=...)``) on ``recipe.batch_size`` items (chunks,
-    frame pairs) of ``dataset`` per step, each item's ``.to(device)`` first, with the recipe's optimiser, schedule (``recipe.schedule()``) and
+    frame pairs) of ``dataset`` per step and rank, each item's ``.to(device)`` first, with the recipe's optimiser, schedule (``recipe.schedule()``) and
     ``checkpoint_every``; the other arguments go to :func:`~priors3d.train.loop.run_training`."""
 
     def batch(step: int):
-        return [dataset_item(dataset, step * recipe.batch_size + b, seed).to(device) for b in range(recipe.batch_size)]
+        return [dataset_item(dataset, position, seed).to(device) for position in item_positions(step, recipe.batch_size)]
 
     def losses(samples, stage: str, step: int) -> dict:
-        return model.losses(samples, stage, generator=torch.Generator().manual_seed(seed * 1_000_003 + step))
+        return model.losses(samples, stage, generator=torch.Generator().manual_seed(sampling_seed(seed, step)))
 
     return run_training(model, make_optimizer(model, recipe), stages=stages, loss_fn=losses, batch_fn=batch,
                         lr_at=recipe.schedule(), kind=kind, config=config, checkpoint=checkpoint,

@@ -10,7 +10,8 @@ pre-training on a dataset folder made by ``python -m priors3d make-data``:
 * **Batches.** Step ``t`` of a run with seed ``s`` uses batch ``t mod E`` of epoch ``t div E`` (E = frames //
   batch size) of the permutation drawn from ``numpy.random.default_rng([s, epoch])``, and flips each
   image (and its labels) horizontally with probability 1/2 drawn from ``default_rng([s, t])``. The data
-  order therefore depends only on ``(seed, step)``.
+  order therefore depends only on ``(seed, step)``. Under torchrun, ``batch_size`` is per rank: the
+  step's batch of ``W * batch_size`` frames is drawn as above and rank ``r`` takes its ``r``-th slice.
 * **Loss.** Per-pixel cross entropy over the K = 11 classes with void (0) ignored. ENet's class weights
   ``1 / ln(1.02 + p_c)`` (``p_c`` = the class's share of the labelled training pixels; ``weighted=True``)
   are available, but on the compact budget they cost mIoU (measured below), so the default is unweighted.
@@ -70,6 +71,7 @@ from ..io import write_json
 from ..nn.enet import ENetEncoder
 from ..validation import check_int
 from .checkpoint import CheckpointError, load_checkpoint
+from .distributed import ranks
 from .loop import Stage, WarmupCosine, check_checkpoint_free, run_training
 
 __all__ = ["DEFAULT_STEPS", "DEFAULT_LR", "CHECKPOINT_NAME", "METRICS_NAME", "load_frames", "class_weights",
@@ -247,9 +249,12 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
               "seed": seed, "weighted": bool(weighted), "optimizer": "adam", "weight_decay": WEIGHT_DECAY,
               **schedule.to_dict(), "train_scans": train_names}
     data_seconds = time.perf_counter() - clock
+    where = ranks()
 
     def batch(step: int):
-        frames, flips = _batch(step, seed, len(color), batch_size)
+        frames, flips = _batch(step, seed, len(color), batch_size * where.world_size)  # the step's frames, all ranks
+        mine = slice(where.rank * batch_size, (where.rank + 1) * batch_size)
+        frames, flips = frames[mine], flips[mine]
         images = model.normalize(color[frames])
         target = torch.from_numpy(labels[frames]).to(device).long()
         flip = torch.from_numpy(flips).to(device)
@@ -281,7 +286,8 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
                     "total": round(data_seconds + train_seconds + eval_seconds, 2)},
         "checkpoint": str(path), "config": {k: v for k, v in config.items() if k != "train_scans"},
     }
-    write_json(out / METRICS_NAME, result)
+    if where.is_main:
+        write_json(out / METRICS_NAME, result)
     return result
 
 

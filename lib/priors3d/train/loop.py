@@ -17,6 +17,12 @@ Every trainer (the 2D encoder, 3D-SIS, the implicit SDF of lesson 01, and the mo
   continues from the checkpoint (model, optimiser, torch random state, log); a checkpoint of another kind
   or configuration is refused. Without ``resume`` an existing checkpoint is never replaced unless
   ``overwrite=True``: it may hold hours of training.
+* **Many processes.** Under ``torchrun`` (:mod:`priors3d.train.distributed`) the loss function runs
+  through DistributedDataParallel, which averages the gradients over ranks; rank 0 alone writes
+  checkpoints and shows the bar, the logged losses are averaged over ranks, each rank's random state is
+  saved for resumption, a checkpoint of another world size is refused, and at the end the ranks' parameters
+  are checked to be identical. ``batch_fn`` must read the rank's own items
+  (:func:`~priors3d.train.distributed.item_positions`).
 
 The learning-rate schedules are small callables ``step -> lr`` with a ``to_dict()`` for the run's
 configuration: :class:`ConstantThenDecay`, :class:`WarmupCosine`, :class:`Cosine`, :class:`StepDecay`.
@@ -36,7 +42,8 @@ from tqdm.auto import tqdm
 
 from ..validation import check_int
 from ..io import write_json
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .distributed import LossModule, average_losses, parameters_agree, ranks
 
 __all__ = ["Stage", "stages_from_steps", "stage_of", "ConstantThenDecay", "WarmupCosine", "Cosine", "StepDecay",
            "TrainingResult",
@@ -172,12 +179,13 @@ class CheckpointExistsError(FileExistsError, ValueError):
 class TrainingResult:
     """What :func:`run_training` did: ``log`` (one row per step of the whole run, resumed part included),
     ``resumed_from`` (steps found in the checkpoint), ``seconds`` (wall time of this call) and
-    ``stage_seconds`` (per stage, the summed ``seconds`` of its rows)."""
+    ``stage_seconds`` (per stage, the summed ``seconds`` of its rows) and ``world_size`` (processes)."""
 
     log: list
     resumed_from: int
     seconds: float
     stage_seconds: dict
+    world_size: int = 1
 
     @property
     def final(self) -> dict:
@@ -229,14 +237,16 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
     total = sum(s.steps for s in stages)
     ends = set(np.cumsum([s.steps for s in stages]).tolist())
     path = None if checkpoint is None else Path(checkpoint)
+    where = ranks()
     start, log = 0, []
     if path is not None:
         check_checkpoint_free(path, resume, overwrite)
         if resume and path.exists():
-            state = load_checkpoint(path, model=model, optimizer=optimizer, config=config, kind=kind,
-                                    restore_rng=True)
-            start, log = int(state["step"]), list(state["extra"].get("log", []))
-    bar = tqdm(total=total, initial=start, desc=desc, disable=not progress, leave=leave)
+            start, log = _resume(path, model, optimizer, config, kind, where)
+    forward = loss_fn
+    if where.world_size > 1:  # unused parameters: a stage of 3D-SIS trains only some heads
+        forward = torch.nn.parallel.DistributedDataParallel(LossModule(model, loss_fn), find_unused_parameters=True)
+    bar = tqdm(total=total, initial=start, desc=desc, disable=not progress or not where.is_main, leave=leave)
     model.train()
     clock = time.perf_counter()
     for step in range(start, total):
@@ -246,32 +256,62 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
         if lr_at is not None:
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step)
-        losses = loss_fn(batch, stage, step)
+        losses = forward(batch, stage, step)
         loss = sum(losses.values())
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        log.append({"step": step + 1, "stage": stage, **{k: float(v.item()) for k, v in losses.items()},
-                    "seconds": round(time.perf_counter() - step_start, 3)})
-        bar.set_postfix(stage=stage, loss=f"{loss.item():.3f}")
+        seconds = round(time.perf_counter() - step_start, 3)
+        values = average_losses(losses, where)
+        log.append({"step": step + 1, "stage": stage, **values, "seconds": seconds})
+        bar.set_postfix(stage=stage, loss=f"{sum(values.values()):.3f}")
         bar.update(1)
         if path is not None and ((step + 1) % checkpoint_every == 0 or step + 1 in ends):
-            save_checkpoint(path, model=model, optimizer=optimizer, step=step + 1, config=config, kind=kind,
-                            extra={"log": log})
+            _save(path, model, optimizer, step + 1, config, kind, log, where)
     bar.close()
+    if not parameters_agree(model, where):
+        raise RuntimeError(f"{desc}: the {where.world_size} ranks ended with different parameters; every rank must "
+                           "run the same steps on a model built from the same seed")
     stage_seconds = {s.name: round(sum(r.get("seconds", 0.0) for r in log if r["stage"] == s.name), 1)
                      for s in stages}
     return TrainingResult(log=log, resumed_from=start, seconds=time.perf_counter() - clock,
-                          stage_seconds=stage_seconds)
+                          stage_seconds=stage_seconds, world_size=where.world_size)
+
+
+def _resume(path: Path, model, optimizer, config: dict, kind: str, where) -> tuple[int, list]:
+    """Restore model, optimiser and random state from ``path``; (steps done, log so far)."""
+    state = load_checkpoint(path, model=model, optimizer=optimizer, config=config, kind=kind, restore_rng=True)
+    written_by = int(state["extra"].get("world_size", 1))
+    if written_by != where.world_size:
+        raise CheckpointError(f"{path.name}: was written by a run on {written_by} process(es), this one has "
+                              f"{where.world_size}; resume it with the same number (torchrun --nproc_per_node "
+                              f"{written_by}, or one process for 1): the items each rank reads depend on it")
+    if where.world_size > 1:
+        torch.set_rng_state(state["extra"]["rank_rng"][where.rank].cpu())
+    return int(state["step"]), list(state["extra"].get("log", []))
+
+
+def _save(path: Path, model, optimizer, step: int, config: dict, kind: str, log: list, where) -> None:
+    """Rank 0 writes the checkpoint, with every rank's torch random state when there are several."""
+    extra = {"log": log, "world_size": where.world_size}
+    if where.world_size > 1:
+        states = [None] * where.world_size
+        torch.distributed.all_gather_object(states, torch.get_rng_state())
+        extra["rank_rng"] = states
+    if where.is_main:
+        save_checkpoint(path, model=model, optimizer=optimizer, step=step, config=config, kind=kind, extra=extra)
 
 
 def write_training_summary(run: TrainingResult, path, **fields) -> dict:
     """A trainer's summary of ``run``: ``fields`` (e.g. variant, steps, checkpoint) plus ``resumed_from``,
     ``train_seconds`` (this call), ``stage_seconds`` and ``final_losses`` (the last log row); written with the
-    whole step ``log`` (losses rounded to 5 decimals) to the JSON file ``path``, and returned without it."""
+    whole step ``log`` (losses rounded to 5 decimals) to the JSON file ``path`` (by rank 0), and returned
+    without it."""
     log = [{k: round(v, 5) if isinstance(v, float) and k != "seconds" else v for k, v in row.items()}
            for row in run.log]
     summary = {**fields, "resumed_from": run.resumed_from, "train_seconds": round(run.seconds, 1),
-               "stage_seconds": run.stage_seconds, "final_losses": log[-1] if log else {}}
-    write_json(path, {**summary, "log": log})
+               "stage_seconds": run.stage_seconds, "world_size": run.world_size,
+               "final_losses": log[-1] if log else {}}
+    if ranks().is_main:
+        write_json(path, {**summary, "log": log})
     return summary
