@@ -54,15 +54,20 @@ class _SameConv3d(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        x, weight = ctx.saved_tensors
+        saved_x, saved_weight = ctx.saved_tensors
+        # Under autocast the forward convolved in grad's (lower) precision: so does the backward, and the
+        # gradients return in the inputs' own dtypes.
+        x, weight = saved_x.to(grad.dtype), saved_weight.to(grad.dtype)
         grad_x = grad_w = grad_b = None
         if ctx.needs_input_grad[0]:
-            grad_x = F.conv3d(F.pad(grad, ctx.pad), weight.flip(2, 3, 4).transpose(0, 1))
+            grad_x = F.conv3d(F.pad(grad, ctx.pad), weight.flip(2, 3, 4).transpose(0, 1)).to(saved_x.dtype)
         want_w, want_b = ctx.needs_input_grad[1], ctx.has_bias and ctx.needs_input_grad[2]
         if want_w or want_b:
             _, grad_w, grad_b = torch.ops.aten.convolution_backward(
                 grad, F.pad(x, ctx.pad), weight, [weight.shape[0]] if ctx.has_bias else None, [1] * 3, [0] * 3,
                 [1] * 3, False, [0] * 3, 1, [False, want_w, want_b])
+            grad_w = None if grad_w is None else grad_w.to(saved_weight.dtype)
+            grad_b = None if grad_b is None else grad_b.to(saved_weight.dtype)
         return grad_x, grad_w, grad_b, None
 
 

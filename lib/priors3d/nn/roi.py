@@ -381,7 +381,7 @@ class MultiLevelRoIPool(nn.Module):
         for m in maps.unique().tolist():
             rows = torch.nonzero(maps == m).flatten()
             out[rows] = roi_pool_3d(features[m], boxes[rows], batch_index[rows], self.spatial_scales[m],
-                                    self.output_size)
+                                    self.output_size).to(out.dtype)  # one dtype under autocast
         return out
 
 

@@ -65,9 +65,12 @@ class CSCRecipe(Recipe):
     public code's lr, momentum and weight decay; ``batch_size`` frame pairs per step (the public code: 4 per
     GPU); the rate is multiplied by ``gamma`` every ``decay_every`` steps (0: every 1 % of the run).
     ``min_overlap``: the least overlap of a training pair (Section 5.6: 30 %; the committed sample's sparse
-    16-frame scans have no such pair, so its quick recipe takes 10 %). ``lr_decay_steps`` is unused (0)."""
+    16-frame scans have no such pair, so its quick recipe takes 10 %). ``lr_decay_steps`` is unused (0).
+    No mixed precision: the sparse layers accumulate float32 outputs with ``index_add_``, which refuses
+    bfloat16 products, and PointInfoNCE's logits at temperature 0.07 want float32's precision."""
 
     STAGES: ClassVar[tuple] = STAGES
+    MIXED_PRECISION: ClassVar[bool] = False
 
     steps: tuple = (500,)
     optimizer: str = "sgd"

@@ -32,12 +32,15 @@ OPTIMIZERS = ("sgd", "adam")
 class Recipe:
     """Steps per stage, optimiser, learning rate and batch of a training run; saved with its checkpoints.
 
-    A subclass names its stages (``STAGES``) and sets its defaults. The last ``lr_decay_steps`` steps train
+    A subclass names its stages (``STAGES``) and sets its defaults, and says whether its model may train in
+    bfloat16 autocast on a GPU (``MIXED_PRECISION``; dense convolutions may, see
+    :func:`~priors3d.train.loop.run_training`). The last ``lr_decay_steps`` steps train
     at ``lr / 10`` (the dissertation divides its rate by 10 every 100k steps; rescaled here).
     ``checkpoint_every`` is how often the run is saved, not part of what it computes.
     """
 
     STAGES: ClassVar[tuple] = ("train",)
+    MIXED_PRECISION: ClassVar[bool] = True
 
     steps: tuple = (300,)
     optimizer: str = "adam"
@@ -115,4 +118,4 @@ def train_on_chunks(model, dataset, recipe: Recipe, *, stages, seed: int, device
     return run_training(model, make_optimizer(model, recipe), stages=stages, loss_fn=losses, batch_fn=batch,
                         lr_at=recipe.schedule(), kind=kind, config=config, checkpoint=checkpoint,
                         checkpoint_every=recipe.checkpoint_every, resume=resume, overwrite=overwrite,
-                        progress=progress, desc=desc)
+                        progress=progress, desc=desc, mixed_precision=recipe.MIXED_PRECISION)

@@ -269,7 +269,7 @@ def train_enet(data_dir, out_dir, *, steps: int = DEFAULT_STEPS, batch_size: int
     run = run_training(model, optimizer, stages=[Stage("train", steps)], loss_fn=loss, batch_fn=batch,
                        lr_at=schedule, kind=CHECKPOINT_KIND, config=config, checkpoint=path,
                        checkpoint_every=checkpoint_every, resume=resume, overwrite=overwrite, progress=progress,
-                       desc="train ENet (2D)")
+                       desc="train ENet (2D)", mixed_precision=True)
     start, log = run.resumed_from, run.log
     train_seconds = time.perf_counter() - clock
     train_frames = len(color)

@@ -23,6 +23,10 @@ Every trainer (the 2D encoder, 3D-SIS, the implicit SDF of lesson 01, and the mo
   saved for resumption, a checkpoint of another world size is refused, and at the end the ranks' parameters
   are checked to be identical. ``batch_fn`` must read the rank's own items
   (:func:`~priors3d.train.distributed.item_positions`).
+* **Mixed precision.** With ``mixed_precision=True`` and the model on a GPU that supports bfloat16, the
+  loss function runs under ``torch.autocast("cuda", torch.bfloat16)`` (bfloat16 has float32's range, so
+  no loss scaling is needed); the parameters, optimiser and gradients stay float32. On the CPU it is off,
+  so CPU results do not depend on the flag.
 
 The learning-rate schedules are small callables ``step -> lr`` with a ``to_dict()`` for the run's
 configuration: :class:`ConstantThenDecay`, :class:`WarmupCosine`, :class:`Cosine`, :class:`StepDecay`.
@@ -30,6 +34,7 @@ configuration: :class:`ConstantThenDecay`, :class:`WarmupCosine`, :class:`Cosine
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -47,7 +52,7 @@ from .distributed import LossModule, average_losses, parameters_agree, ranks
 
 __all__ = ["Stage", "stages_from_steps", "stage_of", "ConstantThenDecay", "WarmupCosine", "Cosine", "StepDecay",
            "TrainingResult",
-           "CheckpointExistsError", "check_checkpoint_free", "dataset_item", "run_training",
+           "CheckpointExistsError", "check_checkpoint_free", "dataset_item", "run_training", "autocast_context",
            "write_training_summary"]
 
 
@@ -208,7 +213,7 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
                  lr_at: Callable[[int], float] | None = None, kind: str, config: dict,
                  checkpoint: Path | str | None = None, checkpoint_every: int = 50, resume: bool = False,
                  overwrite: bool = False, progress: bool = True, desc: str = "train",
-                 leave: bool = True) -> TrainingResult:
+                 leave: bool = True, mixed_precision: bool = False) -> TrainingResult:
     """Train ``model`` through ``stages`` (see the module docstring).
 
     Args:
@@ -224,6 +229,7 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
         resume: continue from ``checkpoint`` when it exists.
         overwrite: allow replacing an existing checkpoint when not resuming.
         progress, desc, leave: the tqdm bar (postfix: stage and running loss).
+        mixed_precision: bfloat16 autocast of the loss function on CUDA (ignored on the CPU).
     Returns:
         a :class:`TrainingResult`.
     Raises:
@@ -246,6 +252,7 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
     forward = loss_fn
     if where.world_size > 1:  # unused parameters: a stage of 3D-SIS trains only some heads
         forward = torch.nn.parallel.DistributedDataParallel(LossModule(model, loss_fn), find_unused_parameters=True)
+    precision = autocast_context(model, mixed_precision)
     bar = tqdm(total=total, initial=start, desc=desc, disable=not progress or not where.is_main, leave=leave)
     model.train()
     clock = time.perf_counter()
@@ -256,7 +263,8 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
         if lr_at is not None:
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step)
-        losses = forward(batch, stage, step)
+        with precision():
+            losses = forward(batch, stage, step)
         loss = sum(losses.values())
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -276,6 +284,16 @@ def run_training(model: torch.nn.Module, optimizer: torch.optim.Optimizer, *, st
                      for s in stages}
     return TrainingResult(log=log, resumed_from=start, seconds=time.perf_counter() - clock,
                           stage_seconds=stage_seconds, world_size=where.world_size)
+
+
+def autocast_context(model: torch.nn.Module, mixed_precision: bool):
+    """A factory of the context the loss function runs in: bfloat16 autocast when ``mixed_precision`` and the
+    model's parameters are on a CUDA device that supports bfloat16, else a no-op."""
+    param = next(model.parameters(), None)
+    on_gpu = param is not None and param.device.type == "cuda"
+    if mixed_precision and on_gpu and torch.cuda.is_bf16_supported():
+        return lambda: torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext
 
 
 def _resume(path: Path, model, optimizer, config: dict, kind: str, where) -> tuple[int, list]:
