@@ -4,6 +4,7 @@ Commands:
     bench fusion    time priors3d's TSDF fusion against Open3D's on the same frames and grid
     bench backprojection  time the back-projection layer, all views at once vs one view at a time
     bench sparse    time the sparse 3^3 submanifold convolution against spconv's CPU forward (if installed)
+    bench sis-step  where a 3D-SIS training step spends its time, the 2D features computed vs cached
     reproduce       the main job: run every pipeline step into a results folder (resumable)
     student         write student copies of the notebooks (exercise solutions replaced by stubs)
     make-sample     regenerate the committed data sample (data_small/)
@@ -57,6 +58,35 @@ def _bench(args) -> int:
         print("profile of priors3d (top operators by self CPU time):")
         for row in result["profile"]:
             print(f"  {row['op']:<28}{row['share'] * 100:6.1f} %  {row['ms_per_frame']:.2f} ms/frame")
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def _bench_sis_step(args) -> int:
+    from .bench.sis_step import run_sis_step_benchmark
+    from .io import write_json
+
+    try:
+        result = run_sis_step_benchmark(data_dir=args.data_dir, variant=args.variant, steps=args.steps,
+                                        batch=args.batch, threads=args.threads)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    s = result["settings"]
+    print(f"3D-SIS training step (mask stage, all losses), {s['batch']} chunks of {s['chunk_shape']} voxels, "
+          f"{s['views']} views per chunk, mean of {s['steps']} steps, {s['threads']} torch thread(s); chunk reading "
+          f"{result['chunk_reading_s']:.2f} s per step (not in the rows)")
+    parts = ("forward", "2D features", "back-projection", "backward_update", "step")
+    print(f"{'mode':<34}" + "".join(f"{p.replace('_', ' + '):>19}" for p in parts))
+    for mode, m in result["modes"].items():
+        print(f"{mode:<34}" + "".join(f"{m[p]:>19.3f}" for p in parts))
+    r = result["ratios"]
+    print(f"step ratios: colour / geo {r['colour_computed_over_geo']:.2f} (features computed), "
+          f"{r['colour_cached_over_geo']:.2f} (cached); computed / cached {r['computed_over_cached']:.2f}")
+    w = result["whole_scan_colour_volume_s"]
+    print(f"colour volume of the whole scan {s['whole_scan']} with its {s['whole_scan_frames']} frames: {w['computed']:.3f} s "
+          f"computed, {w['cached']:.3f} s cached (ratio {result['whole_scan_computed_over_cached']:.2f})")
     if args.json:
         write_json(args.json, result)
     return 0
@@ -502,6 +532,16 @@ def build_parser() -> argparse.ArgumentParser:
     backproj.add_argument("--crop-voxels", type=int, default=10, help="edge of the crop the slow reference runs on")
     backproj.add_argument("--json", type=Path, help="write the figures to this JSON file")
     backproj.set_defaults(run=_bench_backprojection)
+    step = bench_sub.add_parser("sis-step", help="where a 3D-SIS training step spends its time; 2D features "
+                                                "computed vs cached")
+    step.add_argument("--data-dir", default=None, help="dataset folder (default: $PRIORS3D_DATA_DIR or "
+                                                       "~/.cache/priors3d/datasets/compact-seed0)")
+    step.add_argument("--variant", default="geo+5views", help="the colour variant to time against geo")
+    step.add_argument("--steps", type=int, default=5, help="timed steps per mode")
+    step.add_argument("--batch", type=int, default=2, help="chunks per step")
+    step.add_argument("--threads", type=int, default=1, help="torch threads, pinned for the run")
+    step.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    step.set_defaults(run=_bench_sis_step)
     sparse = bench_sub.add_parser("sparse", help="sparse 3^3 submanifold convolution: priors3d vs spconv's CPU forward")
     sparse.add_argument("--data-dir", default=None, help="dataset folder whose first test scan is used (as for "
                                                          "bench backprojection)")

@@ -41,6 +41,7 @@ from torch import nn
 from ..geometry.camera import check_intrinsics, check_pose, invert_pose
 from ..geometry.grid import VoxelGrid
 from ..geometry.projection import check_depth_tolerance, voxel_pixels
+from .frame_features import frame_features
 
 __all__ = ["BackProjection", "backproject_features", "backproject_features_reference", "freeze_encoder",
            "sample_color_volume"]
@@ -165,7 +166,8 @@ def freeze_encoder(encoder: nn.Module) -> nn.Module:
     return encoder.eval()
 
 
-def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_tolerance: float | None = None) -> torch.Tensor:
+def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_tolerance: float | None = None,
+                        cache=None) -> torch.Tensor:
     """(C, X, Y, Z) float32 back-projected features of a detection sample's frames (all zeros without frames).
 
     Args:
@@ -173,13 +175,16 @@ def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_toleran
             :class:`~priors3d.nn.enet.ENetEncoder`); run without gradient.
         sample: a :class:`~priors3d.data.datasets.DetectionSample` (its colour, depth, poses, intrinsics, grid).
         channels: C, the encoder's feature channels. depth_tolerance: as :func:`backproject_features`.
+        cache: a :class:`~priors3d.nn.frame_features.FrameFeatureCache` that keeps each frame's features;
+            None computes them (:func:`~priors3d.nn.frame_features.frame_features`: the same values).
     """
     X, Y, Z = sample.geometry.shape[1:]
     device = sample.geometry.device
     if sample.num_views == 0:
         return torch.zeros((channels, X, Y, Z), device=device)
     with torch.no_grad():
-        features = encoder.features(encoder.normalize(sample.color))
+        features = (frame_features(encoder, sample.color) if cache is None
+                    else cache.features(encoder, sample.color))
         volume = backproject_features(features, sample.depth, sample.poses, sample.intrinsics, sample.grid,
                                       depth_tolerance=depth_tolerance)
     return volume.float()

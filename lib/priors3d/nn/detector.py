@@ -80,6 +80,7 @@ class ColorDetector(nn.Module):
             raise ValueError("config.use_color is True: pass the trained 2D color_encoder")
         self.config = config
         self.color_encoder = freeze_encoder(color_encoder) if config.use_color else None
+        self.feature_cache = None
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -87,11 +88,18 @@ class ColorDetector(nn.Module):
             self.color_encoder.eval()
         return self
 
+    def use_feature_cache(self, cache) -> "ColorDetector":
+        """Keep the frozen encoder's per-frame features in ``cache`` (a
+        :class:`~priors3d.nn.frame_features.FrameFeatureCache`, or None for none); the outputs are the same."""
+        self.feature_cache = cache
+        return self
+
     def color_volume(self, sample) -> torch.Tensor | None:
         """(C, X, Y, Z) back-projected 2D features of a detection sample's frames, or None without colour."""
         if self.color_encoder is None:
             return None
-        return sample_color_volume(self.color_encoder, sample, self.config.color_channels, self.config.depth_tolerance)
+        return sample_color_volume(self.color_encoder, sample, self.config.color_channels, self.config.depth_tolerance,
+                                   cache=self.feature_cache)
 
     def _build_rpn(self, in_channels: Sequence[int], stride: int, head_norm: str | None = None) -> RegionProposalNetwork:
         """The 3D-RPN of the config on feature maps of ``in_channels`` (small anchors first) at ``stride``."""

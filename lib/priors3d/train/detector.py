@@ -18,11 +18,12 @@ from typing import ClassVar
 import torch
 
 from ..validation import check_int
+from ..nn.frame_features import FrameFeatureCache
 from .distributed import item_positions, sampling_seed
-from .enet import load_enet
+from .enet import encoder_for, load_enet
 from .loop import ConstantThenDecay, Stage, TrainingResult, dataset_item, run_training, stages_from_steps
 
-__all__ = ["OPTIMIZERS", "Recipe", "new_detector", "make_optimizer", "train_on_chunks"]
+__all__ = ["OPTIMIZERS", "Recipe", "new_detector", "build_detector", "make_optimizer", "train_on_chunks"]
 
 #: Optimisers a recipe may name.
 OPTIMIZERS = ("sgd", "adam")
@@ -80,7 +81,9 @@ def new_detector(model_class, config, enet_path, *, seed: int, device, what: str
 
     torch is seeded with ``seed`` first, so the weights depend on it alone. When ``config.use_color`` the
     trained 2D encoder at ``enet_path`` is loaded once: it is the model's frozen encoder and sets
-    ``config.color_channels``. ``what`` names the model in the error for a missing ``enet_path``.
+    ``config.color_channels``, and its per-frame features are kept in the default
+    :class:`~priors3d.nn.frame_features.FrameFeatureCache`. ``what`` names the model in the error for a
+    missing ``enet_path``.
     """
     torch.manual_seed(seed)  # before the encoder is built: its initialisation draws from the seeded generator
     encoder = None
@@ -89,7 +92,17 @@ def new_detector(model_class, config, enet_path, *, seed: int, device, what: str
             raise ValueError(f"{what} uses colour: pass enet_path (train it with `python -m priors3d train enet`)")
         encoder = load_enet(enet_path, device=device)
         config = dataclasses.replace(config, color_channels=encoder.feature_channels)
-    return model_class(config, encoder).to(device), config
+    return _with_feature_cache(model_class(config, encoder).to(device)), config
+
+
+def build_detector(model_class, config, enet_path=None, device="cpu"):
+    """``model_class(config, encoder)`` on ``device`` for a saved ``config``, with the trained 2D encoder from
+    ``enet_path`` when it uses colour (its features kept in the default feature cache), for loading weights."""
+    return _with_feature_cache(model_class(config, encoder_for(config, enet_path, device)).to(device))
+
+
+def _with_feature_cache(model):
+    return model.use_feature_cache(FrameFeatureCache()) if model.config.use_color else model
 
 
 def make_optimizer(model: torch.nn.Module, recipe) -> torch.optim.Optimizer:

@@ -32,8 +32,7 @@ from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_
 from ..validation import check_int
 from .checkpoint import load_checkpoint
 from .completion import decoupled_baselines
-from .detector import Recipe, new_detector, train_on_chunks
-from .enet import encoder_for
+from .detector import Recipe, build_detector, new_detector, train_on_chunks
 from .loop import check_checkpoint_free, write_training_summary
 from .sis import checkpoint_path as sis_checkpoint_path
 from .sis import load_sis
@@ -96,7 +95,7 @@ def amodal_box_sizes(scans: list[Scan]) -> np.ndarray:
 
 def build_model(config: RevealNetConfig, enet_path=None, device="cpu") -> RevealNet:
     """A :class:`RevealNet` for ``config``, with the trained 2D encoder from ``enet_path`` when it uses colour."""
-    return RevealNet(config, encoder_for(config, enet_path, device)).to(device)
+    return build_detector(RevealNet, config, enet_path, device)
 
 
 def train_revealnet(data_dir, out_dir, *, variant: str = "revealnet", recipe: RevealNetRecipe | str = "compact",

@@ -29,8 +29,7 @@ from ..eval.detection import evaluate_detector, forward_time_table, variant_tabl
 from ..io import atomic_write_text, write_json
 from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
 from .checkpoint import load_checkpoint
-from .detector import Recipe, new_detector, train_on_chunks
-from .enet import encoder_for
+from .detector import Recipe, build_detector, new_detector, train_on_chunks
 from .loop import check_checkpoint_free, write_training_summary
 
 __all__ = ["VARIANTS", "RECIPES", "SISRecipe", "CHECKPOINT_KIND", "build_model", "training_box_sizes", "train_sis",
@@ -69,7 +68,7 @@ def _check_variant(variant: str) -> tuple[bool, int]:
 
 def build_model(config: SISConfig, enet_path=None, device="cpu") -> SIS3D:
     """A :class:`SIS3D` for ``config``, with the trained 2D encoder from ``enet_path`` when it uses colour."""
-    return SIS3D(config, encoder_for(config, enet_path, device)).to(device)
+    return build_detector(SIS3D, config, enet_path, device)
 
 
 def training_box_sizes(scans: list[Scan]) -> np.ndarray:
