@@ -335,12 +335,24 @@ def _sparse_bench_step(out: Path, quick: bool, data_dir: Path | None = None) -> 
     return Step("bench sparse", [settings], [result], run)
 
 
+def _sis_step_bench_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
+    result = out / "bench_sis_step.json"
+    settings = {"steps": 1 if quick else 5, "threads": 1}
+
+    def run(resume: bool):
+        from .bench.sis_step import run_sis_step_benchmark
+
+        write_json(result, run_sis_step_benchmark(data_dir=data_dir, **settings))
+
+    return Step("bench sis-step", [settings], [result], run)
+
+
 def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
             + [_bench_step(out, quick), _backprojection_step(out, quick, data_dir),
-               _sparse_bench_step(out, quick, data_dir)])
+               _sparse_bench_step(out, quick, data_dir), _sis_step_bench_step(out, quick, data_dir)])
 
 
 def _environment() -> dict:
@@ -438,6 +450,7 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "csc": read_json(out / "csc" / "csc_metrics.json", default=None),
         "csc_tables": _read_text(out / "csc" / "csc_tables.md"),
         "bench_sparse": read_json(out / "bench_sparse.json", default=None),
+        "bench_sis_step": read_json(out / "bench_sis_step.json", default=None),
     }
 
 
@@ -571,6 +584,19 @@ def render_report(metrics: dict) -> str:
                      f"{sp['ratios']['cached_map']:.2f}x spconv's speed ({sp['ratios']['with_map']:.2f}x with maps); "
                      f"spconv backward: {sp['spconv_backward']}")
         lines += ["", "## Sparse convolution benchmark (`python -m priors3d bench sparse`)", "", line + "."]
+    st = metrics.get("bench_sis_step")
+    if st:
+        s = st["settings"]
+        lines += ["", "## Where a 3D-SIS training step's time goes (`python -m priors3d bench sis-step`)", "",
+                  f"Mask stage, {s['batch']} chunks of {s['chunk_shape']} voxels, {s['views']} views, mean of "
+                  f"{s['steps']} steps, {s['threads']} thread(s), seconds:", "",
+                  "| mode | forward | 2D features | back-projection | backward + update | step |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: |"]
+        lines += [f"| {mode} | {m['forward']:.3f} | {m['2D features']:.3f} | {m['back-projection']:.3f} | "
+                  f"{m['backward_update']:.3f} | {m['step']:.3f} |" for mode, m in sorted(st["modes"].items())]
+        lines += ["", f"Colour / geo per step: {st['ratios']['colour_computed_over_geo']:.2f} with the 2D features "
+                      f"computed, {st['ratios']['colour_cached_over_geo']:.2f} cached; a whole scan's colour volume "
+                      f"{st['whole_scan_computed_over_cached']:.2f}x faster cached."]
     bp = metrics.get("bench_backprojection")
     if bp:
         s = bp["settings"]

@@ -93,3 +93,17 @@ def test_the_step_benchmark_reports_every_part_of_a_step(tmp_path, capsys):
     assert "computed / cached" in capsys.readouterr().out
     assert main(["bench", "sis-step", "--data-dir", str(SAMPLE), "--variant", "geo"]) == 2
     assert "variant='geo'" in capsys.readouterr().err
+
+
+def test_the_main_job_profiles_a_step_into_its_report(tmp_path):
+    import priors3d.reproduce as rep
+    from priors3d.io import read_json
+
+    step = next(s for s in rep._steps(tmp_path, True, SAMPLE) if s.name == "bench sis-step")
+    step.run(False)
+    metrics = {"mode": "quick", "environment": {"platform": "p", "cpu_count": 2, "python": "3", "torch": "x",
+                                                 "torch_threads": 2, "device": "cpu"},
+               "steps": {}, "notebooks": {}, "bench_sis_step": read_json(tmp_path / "bench_sis_step.json")}
+    report = rep.render_report(metrics)
+    assert "## Where a 3D-SIS training step's time goes" in report
+    assert report.count("| geo+5views, features ") == 2 and "| geo | " in report
