@@ -311,48 +311,44 @@ def _csc_steps(out: Path, recipe: str, data_dir: Path, models: Path) -> list[Ste
                  [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_step)]
 
 
-def _backprojection_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
-    result = out / "bench_backprojection.json"
-    settings = {"rounds": 1 if quick else 3}
+def _benchmark_step(name: str, out: Path, settings: dict, data_dir: Path | None, benchmark) -> Step:
+    """The step ``bench <name>``: ``benchmark()(data_dir=..., **settings)`` (``benchmark`` returns the
+    function, imported when the step runs) written to ``out/bench_<name with _>.json``."""
+    result = out / f"bench_{name.replace('-', '_')}.json"
 
     def run(resume: bool):
-        from .bench.backprojection import run_backprojection_benchmark
+        write_json(result, benchmark()(data_dir=data_dir, **settings))
 
-        write_json(result, run_backprojection_benchmark(data_dir=data_dir, **settings))
-
-    return Step("bench backprojection", [settings], [result], run)
+    return Step(f"bench {name}", [settings], [result], run)
 
 
-def _sparse_bench_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
-    result = out / "bench_sparse.json"
-    settings = {"rounds": 1 if quick else 5, "threads": 1}
+def _backprojection_bench():
+    from .bench.backprojection import run_backprojection_benchmark
 
-    def run(resume: bool):
-        from .bench.sparse import run_sparse_benchmark
-
-        write_json(result, run_sparse_benchmark(data_dir=data_dir, **settings))
-
-    return Step("bench sparse", [settings], [result], run)
+    return run_backprojection_benchmark
 
 
-def _sis_step_bench_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
-    result = out / "bench_sis_step.json"
-    settings = {"steps": 1 if quick else 5, "threads": 1}
+def _sparse_bench():
+    from .bench.sparse import run_sparse_benchmark
 
-    def run(resume: bool):
-        from .bench.sis_step import run_sis_step_benchmark
+    return run_sparse_benchmark
 
-        write_json(result, run_sis_step_benchmark(data_dir=data_dir, **settings))
 
-    return Step("bench sis-step", [settings], [result], run)
+def _sis_step_bench():
+    from .bench.sis_step import run_sis_step_benchmark
+
+    return run_sis_step_benchmark
 
 
 def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
-            + [_bench_step(out, quick), _backprojection_step(out, quick, data_dir),
-               _sparse_bench_step(out, quick, data_dir), _sis_step_bench_step(out, quick, data_dir)])
+            + [_bench_step(out, quick),
+               _benchmark_step("backprojection", out, {"rounds": 1 if quick else 3}, data_dir, _backprojection_bench),
+               _benchmark_step("sparse", out, {"rounds": 1 if quick else 5, "threads": 1}, data_dir, _sparse_bench),
+               _benchmark_step("sis-step", out, {"steps": 1 if quick else 5, "threads": 1}, data_dir,
+                               _sis_step_bench)])
 
 
 def _environment() -> dict:
