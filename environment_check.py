@@ -30,7 +30,8 @@ The checks:
 2. ``package <name>``: every requirement of ``requirements.txt`` is installed at its pinned version
    (read with :mod:`importlib.metadata`; another version is WARN, a missing one FAIL) and imports.
 3. ``priors3d``: the project's own package imports (and comes from this checkout's ``lib/``).
-4. ``torch runtime``: torch's version, thread count and device (informational).
+4. ``torch runtime``: torch's version, thread count, device and torch.distributed backends (a WARN
+   without gloo, which torchrun training on the CPU needs).
 5. ``open3d runtime``: open3d imports and builds a point cloud; a missing libusb gets its apt-get fix.
 6. ``pyvista render``: pyvista renders a sphere off-screen to a PNG, in a child process with a
    timeout (a crashing GL stack cannot take this script down); the PNG must exist and not be blank.
@@ -365,7 +366,15 @@ def check_torch(repo: Path) -> Result:
         device = f"cuda ({torch.cuda.get_device_name(0)})"
     else:
         device = "cpu"
-    return Result("torch runtime", OK, f"torch {torch.__version__}, {threads} threads, device {device}")
+    dist = torch.distributed
+    backends = ([name for name, ok in (("gloo", dist.is_gloo_available()), ("nccl", dist.is_nccl_available())) if ok]
+                if dist.is_available() else [])
+    detail = (f"torch {torch.__version__}, {threads} threads, device {device}, torch.distributed backends: "
+              f"{', '.join(backends) or 'none'}")
+    if "gloo" not in backends:  # torchrun training on the CPU needs gloo (docs/distributed.md)
+        return Result("torch runtime", WARN, detail + " (no gloo: trainers run in one process only)",
+                      "install the pinned torch of requirements.txt (its CPU build has gloo)")
+    return Result("torch runtime", OK, detail)
 
 
 def check_open3d(repo: Path) -> Result:

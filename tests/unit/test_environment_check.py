@@ -90,6 +90,7 @@ def test_full_run_is_clean_json_with_no_failures(full_run):
     torch_info = next(c for c in report["checks"] if c["name"] == "torch runtime")
     assert "threads" in torch_info["detail"]
     assert "device cpu" in torch_info["detail"] or "device cuda" in torch_info["detail"]
+    assert "torch.distributed backends: gloo" in torch_info["detail"]  # torchrun on the CPU (test_distributed)
 
 
 def test_table_lists_every_check_in_aligned_columns(full_run):
