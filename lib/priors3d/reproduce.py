@@ -26,6 +26,7 @@ so an interrupted run leaves either a finished output or none.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import os
 import platform
@@ -311,33 +312,17 @@ def _csc_steps(out: Path, recipe: str, data_dir: Path, models: Path) -> list[Ste
                  [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_step)]
 
 
-def _benchmark_step(name: str, out: Path, settings: dict, data_dir: Path | None, benchmark) -> Step:
-    """The step ``bench <name>``: ``benchmark()(data_dir=..., **settings)`` (``benchmark`` returns the
-    function, imported when the step runs) written to ``out/bench_<name with _>.json``."""
-    result = out / f"bench_{name.replace('-', '_')}.json"
+def _benchmark_step(name: str, out: Path, settings: dict, data_dir: Path | None) -> Step:
+    """The step ``bench <name>``: ``priors3d.bench.<name with _>.run_<name with _>_benchmark(data_dir=...,
+    **settings)`` (imported when the step runs) written to ``out/bench_<name with _>.json``."""
+    module = name.replace("-", "_")
+    result = out / f"bench_{module}.json"
 
     def run(resume: bool):
-        write_json(result, benchmark()(data_dir=data_dir, **settings))
+        benchmark = getattr(importlib.import_module(f"{__package__}.bench.{module}"), f"run_{module}_benchmark")
+        write_json(result, benchmark(data_dir=data_dir, **settings))
 
     return Step(f"bench {name}", [settings], [result], run)
-
-
-def _backprojection_bench():
-    from .bench.backprojection import run_backprojection_benchmark
-
-    return run_backprojection_benchmark
-
-
-def _sparse_bench():
-    from .bench.sparse import run_sparse_benchmark
-
-    return run_sparse_benchmark
-
-
-def _sis_step_bench():
-    from .bench.sis_step import run_sis_step_benchmark
-
-    return run_sis_step_benchmark
 
 
 def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
@@ -345,10 +330,9 @@ def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
             + [_bench_step(out, quick),
-               _benchmark_step("backprojection", out, {"rounds": 1 if quick else 3}, data_dir, _backprojection_bench),
-               _benchmark_step("sparse", out, {"rounds": 1 if quick else 5, "threads": 1}, data_dir, _sparse_bench),
-               _benchmark_step("sis-step", out, {"steps": 1 if quick else 5, "threads": 1}, data_dir,
-                               _sis_step_bench)])
+               _benchmark_step("backprojection", out, {"rounds": 1 if quick else 3}, data_dir),
+               _benchmark_step("sparse", out, {"rounds": 1 if quick else 5, "threads": 1}, data_dir),
+               _benchmark_step("sis-step", out, {"steps": 1 if quick else 5, "threads": 1}, data_dir)])
 
 
 def _environment() -> dict:

@@ -20,11 +20,12 @@ from ..data.datasets import ChunkDataset, default_data_dir, detection_sample, lo
 from ..models.sis import SIS3D, SISConfig, anchors_from_boxes
 from ..nn.enet import ENetEncoder
 from ..nn.backprojection import backproject_features
-from ..nn.frame_features import FrameFeatureCache, frame_features
+from ..nn.frame_features import FrameFeatureCache, encoder_features
 from ..train.sis import VARIANTS, training_box_sizes
 from ..validation import check_int
 
 __all__ = ["run_sis_step_benchmark"]
+
 
 def _colour_parts(model, chunk) -> tuple[float, float]:
     """Seconds of the 2D features and of their back-projection for the chunks, as the model computes them."""
@@ -34,8 +35,7 @@ def _colour_parts(model, chunk) -> tuple[float, float]:
     with torch.no_grad():
         for sample in chunk:
             start = time.perf_counter()
-            feats = (frame_features(model.color_encoder, sample.color) if model.feature_cache is None
-                     else model.feature_cache.features(model.color_encoder, sample.color))
+            feats = encoder_features(model.color_encoder, sample.color, model.feature_cache)
             middle = time.perf_counter()
             backproject_features(feats, sample.depth, sample.poses, sample.intrinsics, sample.grid,
                                  depth_tolerance=model.config.depth_tolerance)

@@ -41,7 +41,7 @@ from torch import nn
 from ..geometry.camera import check_intrinsics, check_pose, invert_pose
 from ..geometry.grid import VoxelGrid
 from ..geometry.projection import check_depth_tolerance, voxel_pixels
-from .frame_features import frame_features
+from .frame_features import encoder_features
 
 __all__ = ["BackProjection", "backproject_features", "backproject_features_reference", "freeze_encoder",
            "sample_color_volume"]
@@ -183,8 +183,7 @@ def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_toleran
     if sample.num_views == 0:
         return torch.zeros((channels, X, Y, Z), device=device)
     with torch.no_grad():
-        features = (frame_features(encoder, sample.color) if cache is None
-                    else cache.features(encoder, sample.color))
+        features = encoder_features(encoder, sample.color, cache)
         volume = backproject_features(features, sample.depth, sample.poses, sample.intrinsics, sample.grid,
                                       depth_tolerance=depth_tolerance)
     return volume.float()

@@ -35,7 +35,8 @@ from torch import nn
 
 from ..io import atomic_write_bytes
 
-__all__ = ["STORED_DTYPE", "default_feature_dir", "encoder_digest", "frame_features", "FrameFeatureCache"]
+__all__ = ["STORED_DTYPE", "default_feature_dir", "encoder_digest", "frame_features", "encoder_features",
+           "FrameFeatureCache"]
 
 #: Precision of the kept features.
 STORED_DTYPE = torch.float16
@@ -95,13 +96,11 @@ class FrameFeatureCache:
     def features(self, encoder: nn.Module, color: torch.Tensor) -> torch.Tensor:
         """(V, C, h, w) float32 features of (V, H, W, 3) uint8 frames on ``color``'s device, equal to
         :func:`frame_features` (kept ones read back, the others computed and kept)."""
-        folder = self.root / self._encoder_key(encoder)
-        rows = []
-        for v in range(len(color)):
-            key = hashlib.sha256(color[v].cpu().contiguous().numpy().tobytes()).hexdigest()
-            rows.append(self._frame(encoder, folder, key, color[v:v + 1]))
-        if not rows:
+        if len(color) == 0:
             raise ValueError("color holds no frame; expected (V, H, W, 3) uint8 with V >= 1")
+        folder = self.root / self._encoder_key(encoder)
+        rows = [self._frame(encoder, folder, hashlib.sha256(color[v].cpu().contiguous().numpy().tobytes()).hexdigest(),
+                            color[v:v + 1]) for v in range(len(color))]
         return torch.cat(rows).to(color.device).float()
 
     def _frame(self, encoder, folder: Path, key: str, color: torch.Tensor) -> torch.Tensor:
@@ -122,3 +121,8 @@ class FrameFeatureCache:
         if self.keep_in_memory:
             self._memory[memo] = feats
         return feats
+
+
+def encoder_features(encoder: nn.Module, color: torch.Tensor, cache: FrameFeatureCache | None = None) -> torch.Tensor:
+    """:func:`frame_features` of the frames, read from and kept in ``cache`` when one is given (the same values)."""
+    return frame_features(encoder, color) if cache is None else cache.features(encoder, color)
