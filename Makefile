@@ -7,6 +7,7 @@ PY := $(VENV)/bin/python
 KERNEL := priors3d
 STAMP := $(VENV)/.priors3d-installed
 RESULTS ?= results
+SEEDS ?= 1
 
 .PHONY: setup check test unit notebooks nbval reproduce lab student bench bench-deps clean-results system-libs kernel
 
@@ -62,7 +63,7 @@ nbval: setup
 
 # The main job: the whole pipeline, resumable (a second run skips finished, valid steps).
 reproduce: setup bench-deps
-	$(PY) -m priors3d reproduce --out $(RESULTS)
+	$(PY) -m priors3d reproduce --out $(RESULTS) --seeds $(SEEDS)
 
 # spconv, for the sparse-convolution benchmark only (pyproject's "bench" extra); without it the benchmark
 # times priors3d alone.

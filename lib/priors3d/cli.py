@@ -160,7 +160,11 @@ def _bench_sparse(args) -> int:
 def _reproduce(args) -> int:
     from .reproduce import reproduce
 
-    return reproduce(Path(args.out), quick=args.quick, force=args.force, data_dir=args.data_dir)
+    try:
+        return reproduce(Path(args.out), quick=args.quick, force=args.force, data_dir=args.data_dir, seeds=args.seeds)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 def _student(args) -> int:
@@ -409,7 +413,8 @@ def _eval_sis(args) -> int:
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
         results = evaluate_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
-                                    progress=not args.no_progress, device=_device(args.device))
+                                    progress=not args.no_progress, device=_device(args.device),
+                                    seeds=tuple(args.seeds))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -429,7 +434,7 @@ def _eval_revealnet(args) -> int:
     variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
         results = evaluate_revealnet_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
-                                              progress=not args.no_progress, repeat_seeds=tuple(args.repeat_seeds),
+                                              progress=not args.no_progress, seeds=tuple(args.seeds),
                                               device=_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -504,6 +509,9 @@ def _detector_eval_arguments(parser, model: str, out: str, writes: str) -> None:
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="SEED",
+                        help=f"training seeds of each variant to score (train {model} --seed SEED; default 0); with "
+                             "several, the tables add each variant's mean and spread over them")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -559,6 +567,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--data-dir", default=None,
                      help="where the make-data step writes the dataset (default: $PRIORS3D_DATA_DIR or "
                           "~/.cache/priors3d/datasets/<preset>-seed0)")
+    rep.add_argument("--seeds", type=int, default=1,
+                     help="train every model with seeds 0 .. SEEDS-1 and report each row's mean and spread "
+                          "(default 1; the runs of earlier seeds are kept)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")
@@ -634,9 +645,6 @@ def build_parser() -> argparse.ArgumentParser:
     esis.set_defaults(run=_eval_sis)
     erev = eval_sub.add_parser("revealnet", help="RevealNet AP tables on whole scans (Tables 4.1 / 4.3 in miniature)")
     _detector_eval_arguments(erev, "revealnet", "results/revealnet", "the tables and metrics")
-    erev.add_argument("--repeat-seeds", type=int, nargs="*", default=[], metavar="SEED",
-                      help="seeds of repeated runs of the full model (train revealnet --seed SEED), scored as rows "
-                           "and used as the spread against which the goals are checked")
     erev.set_defaults(run=_eval_revealnet)
 
     ecsc = eval_sub.add_parser("csc", help="frozen pre-trained features against random init: correspondence "

@@ -38,6 +38,7 @@ from typing import Callable
 
 from .data.datasets import DATA_SEED, DATA_SETTINGS, DATASET_FILE, SPLITS, default_data_dir
 from .io import atomic_write_text, read_json, write_json
+from .validation import check_int
 
 __all__ = ["reproduce", "render_report"]
 
@@ -187,55 +188,64 @@ def _train_arguments(data_dir: Path, models: Path, recipe: str, resume: bool) ->
             "--resume" if resume else "--force", "--no-progress"]
 
 
-def _train_variants(model: str, data_dir: Path, models: Path, recipe: str, variants, resume: bool) -> None:
-    """``python -m priors3d train <model>`` for each 3D-SIS variant, two at a time.
-
-    ``variants`` come cheapest first (more views cost more) and start in reverse order, so the longest runs
-    do not finish last. Each run resumes from its checkpoint when ``resume`` (else starts afresh, ``--force``)
-    and logs to ``models/<model>_<variant>_train.log``.
-    """
-    common = _train_arguments(data_dir, models, recipe, resume)
-    jobs = [(v, [model, "--variant", v, *common], models / f"{model}_{v}_train.log") for v in reversed(variants)]
-    _train_in_parallel(jobs, models, model)
+def _seed_label(seed: int) -> str:
+    """The suffix of a step that trains a repeated seed: "" for seed 0, " seed <k>" otherwise."""
+    return "" if seed == 0 else f" seed {seed}"
 
 
-#: The main job's trainings of Chapter 4's rows as (RevealNet variant, seed) or (baseline network, None),
-#: longest first so that the two workers finish together (step times relative to the full model's, one
-#: thread: no-proxy 1.0, no-color 0.78, no-compl 0.63; the baseline networks are shorter). The full model
-#: runs with a second seed: the spread of its seeds is what each goal's gap is compared with.
-REVEALNET_JOBS = (("revealnet", 0), ("no-proxy", 0), ("revealnet", 1), ("no-color", 0), ("no-compl", 0),
-                  ("scene", None), ("shape", None))
-
-#: Seeds of the repeated runs of the full model in :data:`REVEALNET_JOBS`.
-REVEALNET_REPEAT_SEEDS = tuple(seed for name, seed in REVEALNET_JOBS if name == "revealnet" and seed)
-
-
-def _train_revealnet_rows(data_dir: Path, models: Path, recipe: str, resume: bool) -> None:
-    """Every training of Chapter 4's rows, two at a time: the RevealNet variants, the repeated seeds of the
-    full model (:data:`REVEALNET_REPEAT_SEEDS`) and the two decoupled baselines' networks (``train
-    completion``), in the order of :data:`REVEALNET_JOBS`; logs ``models/<checkpoint name>_train.log``."""
-    from .train.revealnet import checkpoint_path
+def _train_jobs(jobs: list, data_dir: Path, models: Path, recipe: str, resume: bool, what: str) -> None:
+    """``python -m priors3d train <model> --variant V --seed K`` (or ``train completion --network N``) for each
+    job ``(model, variant or network, seed)`` two at a time (:func:`_train_in_parallel`), in the given order;
+    each run resumes its checkpoint when ``resume`` (else starts afresh, ``--force``) and logs to
+    ``models/<checkpoint name>_train.log``."""
+    from .train.completion import checkpoint_path as completion_checkpoint
 
     common = _train_arguments(data_dir, models, recipe, resume)
-    jobs = []
-    for name, seed in REVEALNET_JOBS:
-        if seed is None:  # a baseline network
-            jobs.append((name, ["completion", "--network", name, *common], models / f"{name}_completion_train.log"))
+    started = []
+    for model, name, seed in jobs:
+        if model == "completion":
+            arguments = ["completion", "--network", name]
+            log = models / f"{completion_checkpoint(models, name).stem}_train.log"
         else:
-            log = models / f"{checkpoint_path(models, name, seed).stem}_train.log"
-            jobs.append((f"{name} seed {seed}", ["revealnet", "--variant", name, "--seed", str(seed), *common], log))
-    _train_in_parallel(jobs, models, "RevealNet rows")
+            arguments = [model, "--variant", name, "--seed", str(seed)]
+            log = models / f"{_checkpoint(model, models, name, seed).stem}_train.log"
+        started.append((f"{name}{_seed_label(seed or 0)}", [*arguments, *common], log))
+    _train_in_parallel(started, models, what)
 
 
-def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
-    """Train the 2D encoder, train and evaluate every 3D-SIS variant (Chapter 3's tables) and every RevealNet
-    variant (Chapter 4's)."""
+def _checkpoint(model: str, models: Path, variant: str, seed: int) -> Path:
+    """The checkpoint ``python -m priors3d train <model> --variant variant --seed seed`` writes."""
+    from .train import csc, revealnet, sis
+
+    return {"sis": sis, "revealnet": revealnet, "csc": csc}[model].checkpoint_path(models, variant, seed)
+
+
+#: The main job's RevealNet rows (Chapter 4) per seed, longest first so that the two workers finish together
+#: (step times relative to the full model's, one thread: no-proxy 1.0, no-color 0.78, no-compl 0.63); seed 0
+#: adds the decoupled baselines' networks, which are shorter (``train completion``).
+REVEALNET_ORDER = ("revealnet", "no-proxy", "no-color", "no-compl")
+
+#: The main job's pre-training runs (Chapter 5) per seed: PointContrast and CSC side by side.
+CSC_VARIANTS = ("csc", "pointcontrast")
+
+
+def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+    """Train the 2D encoder; train every 3D-SIS variant (Chapter 3's tables), every RevealNet variant with the
+    baselines' networks (Chapter 4's) and PointContrast and CSC (Chapter 5's) with seeds 0 .. ``seeds`` - 1,
+    one training step per model and seed (so that asking for more seeds later keeps the runs already done),
+    and evaluate each model over all its seeds (mean and spread per row when ``seeds`` > 1)."""
+    from .train.completion import checkpoint_path as completion_checkpoint
+    from .train.completion import NETWORKS
+    from .train.csc import RECIPES as CSC_RECIPES
+    from .train.revealnet import VARIANTS as REVEALNET_VARIANTS
     from .train.sis import VARIANTS
 
+    check_int("seeds", seeds, 1)
     data_dir = Path(data_dir) if data_dir is not None else default_data_dir(quick)
-    models, sis_out, revealnet_out = out / "models", out / "sis", out / "revealnet"
+    models, sis_out, revealnet_out, csc_out = out / "models", out / "sis", out / "revealnet", out / "csc"
     recipe = "quick" if quick else "compact"
     enet_steps = 3 if quick else None
+    seed_list = list(range(seeds))
 
     def train_enet_step(resume: bool):
         from .train.enet import train_enet
@@ -243,73 +253,45 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[S
         kwargs = {} if enet_steps is None else {"steps": enet_steps, "batch_size": 4}
         train_enet(data_dir, models, resume=resume, overwrite=not resume, progress=False, **kwargs)
 
-    steps = [Step("train enet", [{"recipe": recipe, "steps": enet_steps}], [models / "enet.pt"], train_enet_step)]
-    variants = tuple(VARIANTS)
-    steps.append(Step("train sis", [{"recipe": recipe, "variants": variants, "parallel": PARALLEL_TRAININGS}],
-                      [models / f"sis_{v}.pt" for v in variants],
-                      lambda resume: _train_variants("sis", data_dir, models, recipe, variants, resume)))
+    def training(model: str, label: str, jobs: list) -> Step:
+        outputs = [completion_checkpoint(models, n) if m == "completion" else _checkpoint(m, models, n, k)
+                   for m, n, k in jobs]
+        return Step(f"train {model}{label}", [{"recipe": recipe, "jobs": [list(j) for j in jobs],
+                                               "parallel": PARALLEL_TRAININGS}], outputs,
+                    lambda resume: _train_jobs(jobs, data_dir, models, recipe, resume, f"{model}{label}"))
 
-    def eval_step(resume: bool):
+    def eval_sis_step(resume: bool):
         from .train.sis import evaluate_variants
 
-        evaluate_variants(data_dir, models, sis_out, tuple(VARIANTS), progress=False)
-
-    steps.append(Step("eval sis", [{"recipe": recipe}], [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"],
-                      eval_step))
-
-    from .train.completion import checkpoint_path as completion_checkpoint
-    from .train.revealnet import VARIANTS as REVEALNET_VARIANTS
-    from .train.revealnet import checkpoint_path as revealnet_checkpoint
-
-    runs = [(name, seed) for name, seed in REVEALNET_JOBS if seed is not None]
-    networks = [name for name, seed in REVEALNET_JOBS if seed is None]
-    steps.append(Step("train revealnet", [{"recipe": recipe, "jobs": [list(j) for j in REVEALNET_JOBS],
-                                           "parallel": PARALLEL_TRAININGS}],
-                      [revealnet_checkpoint(models, v, s) for v, s in runs]
-                      + [completion_checkpoint(models, n) for n in networks],
-                      lambda resume: _train_revealnet_rows(data_dir, models, recipe, resume)))
+        evaluate_variants(data_dir, models, sis_out, tuple(VARIANTS), progress=False, seeds=seed_list)
 
     def eval_revealnet_step(resume: bool):
         from .train.revealnet import evaluate_revealnet_variants
 
         evaluate_revealnet_variants(data_dir, models, revealnet_out, tuple(REVEALNET_VARIANTS), progress=False,
-                                    repeat_seeds=REVEALNET_REPEAT_SEEDS)
+                                    seeds=seed_list)
 
-    steps.append(Step("eval revealnet", [{"recipe": recipe, "repeat_seeds": list(REVEALNET_REPEAT_SEEDS)}],
-                      [revealnet_out / name for name in ("revealnet_metrics.json", "revealnet_claims.json",
-                                                         "revealnet_tables.md")],
-                      eval_revealnet_step))
-    return steps + _csc_steps(out, recipe, data_dir, models)
-
-
-#: The main job's pre-training runs (Chapter 5): PointContrast and CSC side by side, seed 0.
-CSC_JOBS = (("csc", 0), ("pointcontrast", 0))
-
-
-def _csc_steps(out: Path, recipe: str, data_dir: Path, models: Path) -> list[Step]:
-    """Pre-train :data:`CSC_JOBS` two at a time (``train csc``), then score their frozen features against random
-    initialisations (``eval csc``)."""
-    from .train.csc import RECIPES, checkpoint_path
-
-    csc_out = out / "csc"
-
-    def train_step(resume: bool):
-        common = _train_arguments(data_dir, models, recipe, resume)
-        jobs = [(f"{v} seed {k}", ["csc", "--variant", v, "--seed", str(k), *common],
-                 models / f"{checkpoint_path(models, v, k).stem}_train.log") for v, k in CSC_JOBS]
-        _train_in_parallel(jobs, models, "pre-training")
-
-    def eval_step(resume: bool):
+    def eval_csc_step(resume: bool):
         from .train.csc import evaluate_pretraining
 
-        evaluate_pretraining(data_dir, models, csc_out, variants=tuple(dict.fromkeys(v for v, _ in CSC_JOBS)),
-                             seeds=tuple(sorted({k for _, k in CSC_JOBS})), min_overlap=RECIPES[recipe].min_overlap,
-                             progress=False)
+        evaluate_pretraining(data_dir, models, csc_out, variants=CSC_VARIANTS, seeds=tuple(seed_list),
+                             min_overlap=CSC_RECIPES[recipe].min_overlap, progress=False)
 
-    return [Step("train csc", [{"recipe": recipe, "jobs": [list(j) for j in CSC_JOBS], "parallel": PARALLEL_TRAININGS}],
-                 [checkpoint_path(models, v, k) for v, k in CSC_JOBS], train_step),
-            Step("eval csc", [{"recipe": recipe, "jobs": [list(j) for j in CSC_JOBS]}],
-                 [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_step)]
+    assert set(REVEALNET_ORDER) == set(REVEALNET_VARIANTS)
+    steps = [Step("train enet", [{"recipe": recipe, "steps": enet_steps}], [models / "enet.pt"], train_enet_step)]
+    # 3D-SIS variants cheapest first (more views cost more), started in reverse so the longest do not end last
+    steps += [training("sis", _seed_label(k), [("sis", v, k) for v in reversed(tuple(VARIANTS))]) for k in seed_list]
+    steps.append(Step("eval sis", [{"recipe": recipe, "seeds": seeds}],
+                      [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"], eval_sis_step))
+    steps += [training("revealnet", _seed_label(k), [("revealnet", v, k) for v in REVEALNET_ORDER]
+                       + ([("completion", n, None) for n in NETWORKS] if k == 0 else [])) for k in seed_list]
+    steps.append(Step("eval revealnet", [{"recipe": recipe, "seeds": seeds}],
+                      [revealnet_out / name for name in ("revealnet_metrics.json", "revealnet_claims.json",
+                                                         "revealnet_tables.md")], eval_revealnet_step))
+    steps += [training("csc", _seed_label(k), [("csc", v, k) for v in CSC_VARIANTS]) for k in seed_list]
+    steps.append(Step("eval csc", [{"recipe": recipe, "seeds": seeds}],
+                      [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_csc_step))
+    return steps
 
 
 def _benchmark_step(name: str, out: Path, settings: dict, data_dir: Path | None) -> Step:
@@ -325,9 +307,9 @@ def _benchmark_step(name: str, out: Path, settings: dict, data_dir: Path | None)
     return Step(f"bench {name}", [settings], [result], run)
 
 
-def _steps(out: Path, quick: bool, data_dir: Path | None = None) -> list[Step]:
+def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
-    return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir)
+    return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir, seeds)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
             + [_bench_step(out, quick),
                _benchmark_step("backprojection", out, {"rounds": 1 if quick else 3}, data_dir),
@@ -348,10 +330,11 @@ def _environment() -> dict:
     }
 
 
-def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None) -> int:
+def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None, seeds: int = 1) -> int:
     """Run the pipeline into ``out``; returns 0 when every step succeeded, 1 otherwise.
 
-    ``data_dir``: where the make-data step writes the dataset (None: :func:`default_data_dir`)."""
+    ``data_dir``: where the make-data step writes the dataset (None: :func:`default_data_dir`). ``seeds``: train
+    every model with seeds 0 .. seeds - 1 (the tables then give each row's mean and spread)."""
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -360,7 +343,7 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
     state = read_json(state_path, default={})
     library = _library_digest()
     failures = []
-    steps = _steps(out, quick, data_dir) if data_dir is not None else _steps(out, quick)
+    steps = _steps(out, quick, data_dir, seeds)
     bar = tqdm(steps, desc="reproduce", unit="step")
     for step in bar:
         bar.set_postfix_str(step.name)
@@ -537,14 +520,14 @@ def render_report(metrics: dict) -> str:
     if metrics.get("sis_tables"):
         lines += ["", "## 3D-SIS on the test scans (`python -m priors3d train sis`, `python -m priors3d eval sis`)", "",
                   metrics["sis_tables"]]
-        timing = [(v, m["seconds_per_scan"]) for v, m in (metrics.get("sis") or {}).items()]
+        timing = [(v, m["seconds_per_scan"]) for v, m in (metrics.get("sis") or {}).items() if v != "seeds"]
         if timing:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
     if metrics.get("revealnet_tables"):
         lines += ["", "## RevealNet on the test scans (`python -m priors3d train revealnet`, "
                       "`python -m priors3d eval revealnet`)", "", metrics["revealnet_tables"]]
-        timing = [(v, m["seconds_per_scan"]) for v, m in (metrics.get("revealnet") or {}).items()]
+        timing = [(v, m["seconds_per_scan"]) for v, m in (metrics.get("revealnet") or {}).items() if v != "seeds"]
         if timing:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 
-__all__ = ["ArgumentTypeError", "check_int", "check_positive", "check_fraction", "check_in_range"]
+__all__ = ["ArgumentTypeError", "check_int", "check_positive", "check_fraction", "check_in_range", "check_seeds"]
 
 
 class ArgumentTypeError(TypeError, ValueError):
@@ -32,6 +32,15 @@ def check_int(name: str, value, low: int | None = None, high: int | None = None)
     if (low is not None and value < low) or (high is not None and value > high):
         raise ValueError(f"{name}={value!r} must be an integer" + _bounds(low, high))
     return int(value)
+
+
+def check_seeds(name: str, seeds) -> tuple[int, ...]:
+    """``seeds`` as a tuple of distinct integers >= 0, at least one; ValueError naming ``name`` otherwise."""
+    seeds = tuple(seeds)
+    if not seeds or len(set(seeds)) != len(seeds) or any(isinstance(k, bool) or not isinstance(k, int) or k < 0
+                                                          for k in seeds):
+        raise ValueError(f"{name}={seeds!r}; expected one or more distinct integers >= 0")
+    return seeds
 
 
 def _bounds(low, high) -> str:

@@ -366,21 +366,28 @@ class _MeanAP:
         self.thresholds, self.mean = (0.25, 0.5), np.array([np.nan, map50])
 
 
-def test_goals_are_checked_against_the_spread_of_the_full_models_seeds():
+def test_goals_are_checked_on_the_means_against_the_spread_of_the_seeds():
+    from priors3d.eval.detection import seed_summary
+
     def row(completion, box):
         return {"completion": None if completion is None else _MeanAP(completion), "box": _MeanAP(box)}
 
-    results = {"revealnet": row(0.40, 0.60), "revealnet seed 1": row(0.36, 0.58), "no-proxy": row(0.38, 0.55),
-               "no-color": row(0.20, 0.50), "no-compl": row(None, 0.61), "3D-SIS": row(0.10, 0.45)}
-    checked = {c["claim"]: c for c in rn_train.claims(results, ["revealnet seed 1"])}
+    results = {"revealnet": row(0.40, 0.60), "revealnet seed 1": row(0.36, 0.58), "no-proxy": row(0.36, 0.55),
+               "no-color": row(0.20, 0.50), "no-color seed 1": row(0.10, 0.50), "no-compl": row(None, 0.61),
+               "3D-SIS": row(0.10, 0.45)}
+    checked = {c["claim"]: c for c in rn_train.claims(seed_summary(results, ("completion", "box"), (0.5,)))}
     assert "completion above SC + IS" not in checked  # rows that were not evaluated are skipped
+    assert checked["completion mAP@0.5 >= 0.35"]["value"] == pytest.approx(0.38)  # the mean of the two seeds
     assert checked["completion mAP@0.5 >= 0.35"]["verdict"] == "holds"
     assert checked["proxy loss helps completion"]["spread"] == pytest.approx(0.04)
     assert checked["proxy loss helps completion"]["verdict"] == "holds, within the seed spread"  # gap 0.02
-    assert checked["colour helps completion"]["verdict"] == "holds, beyond the seed spread"  # gap 0.20
-    assert checked["detection above no compl"]["verdict"] == "does not hold, within the seed spread"  # -0.01 against 0.02
-    assert checked["detection above 3D-SIS"]["gap"] == pytest.approx(0.15)
-    no_repeats = rn_train.claims(results, [])
+    colour = checked["colour helps completion"]  # 0.38 against 0.15: the wider spread of the two rows, 0.10
+    assert colour["gap"] == pytest.approx(0.23) and colour["spread"] == pytest.approx(0.10)
+    assert colour["verdict"] == "holds, beyond the seed spread" and colour["compared_runs"] == 2
+    assert checked["detection above no compl"]["verdict"] == "does not hold, within the seed spread"  # -0.02, 0.02
+    assert checked["detection above 3D-SIS"]["gap"] == pytest.approx(0.14)
+    single = {k: v for k, v in results.items() if " seed " not in k}
+    no_repeats = rn_train.claims(seed_summary(single, ("completion", "box"), (0.5,)))
     assert all(c["spread"] is None for c in no_repeats)
     assert {c["verdict"] for c in no_repeats} <= {"holds", "does not hold"}
     table = rn_train.claims_table(no_repeats, "test")

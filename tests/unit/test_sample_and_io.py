@@ -127,7 +127,7 @@ def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkey
     calls, resumed = [], []
     knob = {"value": 1}
 
-    def fake_steps(out, quick):
+    def fake_steps(out, quick, data_dir=None, seeds=1):
         def make(name, value):
             target = out / f"{name}.txt"
 
@@ -221,26 +221,49 @@ def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_
                                        "train csc", "eval csc"]
     outputs = {s.name: {p.name for p in s.outputs} for s in steps}
     assert outputs["train csc"] == {"csc_csc.pt", "csc_pointcontrast.pt"}
-    assert outputs["train revealnet"] == ({f"revealnet_{v}.pt" for v in VARIANTS} | {"revealnet_revealnet_seed1.pt"}
+    assert outputs["train revealnet"] == ({f"revealnet_{v}.pt" for v in VARIANTS}
                                           | {"scene_completion.pt", "shape_completion.pt"})
-    assert rep.REVEALNET_REPEAT_SEEDS == (1,)
-    assert {n for n, seed in rep.REVEALNET_JOBS if seed is None} == set(NETWORKS)
     started = []  # the trainings the step starts, in order, with their arguments
     monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what: started.extend(jobs))
     steps[3].run(False)
-    assert [name for name, _, _ in started][:3] == ["revealnet seed 0", "no-proxy seed 0", "revealnet seed 1"]
-    repeat = dict((name, args) for name, args, _ in started)["revealnet seed 1"]
-    assert repeat[:5] == ["revealnet", "--variant", "revealnet", "--seed", "1"] and "--force" in repeat
-    assert {args[0] for _, args, _ in started} == {"revealnet", "completion"} and len(started) == len(VARIANTS) + 3
+    assert [name for name, _, _ in started][:2] == ["revealnet", "no-proxy"]
+    first = dict((name, args) for name, args, _ in started)["revealnet"]
+    assert first[:5] == ["revealnet", "--variant", "revealnet", "--seed", "0"] and "--force" in first
+    assert [args[:3] for _, args, _ in started][-2:] == [["completion", "--network", n] for n in NETWORKS]
+    assert len(started) == len(VARIANTS) + len(NETWORKS)
     assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_claims.json", "revealnet_tables.md"}
     assert rep._result_parameters(tmp_path, tmp_path / "data")["REVEALNET_RESULTS_DIR"].endswith("revealnet")
+
+
+def test_the_main_job_with_two_seeds_adds_one_training_step_per_model_and_keeps_the_first(tmp_path, monkeypatch):
+    from priors3d.train.revealnet import VARIANTS
+
+    one = {s.name: s for s in rep._model_steps(tmp_path, True, tmp_path / "data")}
+    two = {s.name: s for s in rep._model_steps(tmp_path, True, tmp_path / "data", seeds=2)}
+    assert set(two) - set(one) == {"train sis seed 1", "train revealnet seed 1", "train csc seed 1"}
+    library = "same source"
+    for name in ("train sis", "train revealnet", "train csc"):  # asking for a second seed redoes no first-seed run
+        assert rep._fingerprint(one[name], library) == rep._fingerprint(two[name], library)
+    for name in ("eval sis", "eval revealnet", "eval csc"):  # while the tables are made again over both
+        assert rep._fingerprint(one[name], library) != rep._fingerprint(two[name], library)
+    assert {p.name for p in two["train sis seed 1"].outputs} == {f"sis_{v}_seed1.pt" for v in
+                                                                 ("geo", "geo+1view", "geo+3views", "geo+5views")}
+    started = []
+    monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what: started.extend(jobs))
+    two["train revealnet seed 1"].run(True)
+    assert [name for name, _, _ in started] == [f"{v} seed 1" for v in rep.REVEALNET_ORDER]
+    assert all(args[3:5] == ["--seed", "1"] and "--resume" in args for _, args, _ in started)
+    assert {log.name for _, _, log in started} == {f"revealnet_{v}_seed1_train.log" for v in VARIANTS}
+    with pytest.raises(ValueError, match="seeds=0"):
+        rep._model_steps(tmp_path, True, tmp_path / "data", seeds=0)
 
 
 def test_the_main_job_pre_trains_through_the_command_line_and_scores_the_features(tmp_path):
     from priors3d.io import read_json
 
     sample = Path(__file__).resolve().parents[2] / "data_small" / "scans"
-    train, score = rep._csc_steps(tmp_path, "quick", sample, tmp_path / "models")
+    steps = {s.name: s for s in rep._model_steps(tmp_path, True, sample)}
+    train, score = steps["train csc"], steps["eval csc"]
     train.run(False)  # two `python -m priors3d train csc` processes
     assert all(p.exists() for p in train.outputs)
     for variant in ("csc", "pointcontrast"):

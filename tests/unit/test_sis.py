@@ -337,12 +337,23 @@ def test_evaluate_variants_writes_tables_and_benchmark_files_that_agree(tmp_path
     from priors3d.eval.benchmark_files import evaluate_folders
 
     recipe = sis_train.SISRecipe(steps=(2, 2, 2), batch_size=1, checkpoint_every=6)
-    sis_train.train_sis(SAMPLE, tmp_path / "models", variant="geo", recipe=recipe, progress=False)
+    for seed in (0, 1):  # a repeat sits beside the first run
+        s = sis_train.train_sis(SAMPLE, tmp_path / "models", variant="geo", recipe=recipe, seed=seed, progress=False)
+        assert Path(s["checkpoint"]).name == ("sis_geo.pt" if seed == 0 else "sis_geo_seed1.pt")
+    assert (tmp_path / "models" / "sis_geo_seed1_train.json").exists()
     results = sis_train.evaluate_variants(SAMPLE, tmp_path / "models", tmp_path / "sis", ("geo",), split="val",
-                                          progress=False)
+                                          progress=False, seeds=(0, 1))
     tables = (tmp_path / "sis" / "sis_tables.md").read_text()
-    assert "| geo |" in tables and "Forward pass by scan size" in tables
-    assert set(json.loads((tmp_path / "sis" / "sis_metrics.json").read_text())) == {"geo"}
+    assert "| geo |" in tables and "| geo seed 1 |" in tables and "Forward pass by scan size" in tables
+    metrics = json.loads((tmp_path / "sis" / "sis_metrics.json").read_text())
+    assert set(metrics) == {"geo", "geo seed 1", "seeds"}
+    box50 = [float(results[r]["box"].mean[list(results[r]["box"].thresholds).index(0.5)]) for r in ("geo", "geo seed 1")]
+    summary = metrics["seeds"]["geo"]
+    assert summary["runs"] == 2 and summary["box"]["0.5"]["mean"] == pytest.approx(np.mean(box50))
+    assert summary["box"]["0.5"]["spread"] == pytest.approx(max(box50) - min(box50))
+    assert "| geo | 2 | " in tables  # the mean (spread) row
+    with pytest.raises(ValueError, match="seeds"):
+        sis_train.evaluate_variants(SAMPLE, tmp_path / "models", tmp_path / "sis", ("geo",), seeds=(0, 0))
     mask = results["geo"]["mask"]
     from_files = evaluate_folders(tmp_path / "sis" / "benchmark" / "pred", tmp_path / "sis" / "benchmark" / "gt",
                                   list(mask.class_ids))

@@ -25,7 +25,8 @@ from ..data.scan import Scan
 from .instances import Instances, evaluate_instances, mask_iou
 
 __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
-           "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table", "forward_time_table"]
+           "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table", "forward_time_table",
+           "run_name", "row_of", "seed_summary", "seed_summary_table"]
 
 DOMAINS = ("surface", "grid")
 _CLASS_IDS = [semantic_id(i) for i in range(len(THING_NAMES))]
@@ -257,4 +258,59 @@ def variant_table(results: dict, kind: str, threshold: float) -> str:
         return ""
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def run_name(variant: str, seed: int) -> str:
+    """The row name of one trained run: ``variant`` for seed 0, ``"<variant> seed <k>"`` for a repeat."""
+    return variant if seed == 0 else f"{variant} seed {seed}"
+
+
+def row_of(name: str) -> str:
+    """The variant a row name of :func:`run_name` belongs to (``"geo seed 1"`` -> ``"geo"``)."""
+    return name.split(" seed ")[0]
+
+
+def seed_summary(results: dict, kinds, thresholds=(0.25, 0.5)) -> dict:
+    """Mean and spread of mAP over the seeds of each variant.
+
+    Args:
+        results: row name (:func:`run_name`) -> a dict with an APTable (or None) under each of ``kinds``.
+        kinds: the tables to summarise, e.g. ("box", "mask").
+    Returns:
+        variant -> {"runs": number of seeds, kind: {threshold: {"mean", "spread", "values"}}}, where
+        ``spread`` is max - min of the seeds' mAP (0.0 for one seed) and the values are fractions.
+    """
+    groups: dict[str, list] = {}
+    for name, result in results.items():
+        groups.setdefault(row_of(name), []).append(result)
+    summary = {}
+    for variant, runs in groups.items():
+        entry = {"runs": len(runs)}
+        for kind in kinds:
+            tables = [r[kind] for r in runs if r.get(kind) is not None]
+            if len(tables) != len(runs):
+                continue
+            entry[kind] = {}
+            for th in thresholds:
+                values = [float(t.mean[list(t.thresholds).index(th)]) for t in tables]
+                entry[kind][th] = {"mean": float(np.mean(values)), "spread": float(max(values) - min(values)),
+                                   "values": values}
+        summary[variant] = entry
+    return summary
+
+
+def seed_summary_table(summary: dict, kinds: dict) -> str:
+    """Markdown: one row per variant with more than one seed, mAP (%) as "mean (spread)" per table and
+    threshold; ``kinds``: kind -> column label. Empty when no variant has repeated seeds."""
+    rows = {v: e for v, e in summary.items() if e["runs"] > 1}
+    if not rows:
+        return ""
+    columns = [(kind, label, th) for kind, label in kinds.items() for th in (0.25, 0.5)]
+    header = ["variant", "seeds"] + [f"{label} @{th}" for _, label, th in columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for variant, entry in rows.items():
+        cells = [f"{100 * entry[k][th]['mean']:.1f} ({100 * entry[k][th]['spread']:.1f})" if k in entry else "-"
+                 for k, _, th in columns]
+        lines.append("| " + " | ".join([variant, str(entry["runs"])] + cells) + " |")
     return "\n".join(lines)

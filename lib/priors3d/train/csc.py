@@ -39,7 +39,7 @@ from ..io import atomic_write_text, write_json
 from ..models.csc import STAGES, ContrastiveSceneContexts, CSCConfig, pair_views
 from ..nn.sparse import voxelize
 from ..validation import check_int
-from .checkpoint import load_checkpoint
+from .checkpoint import load_checkpoint, seeded_path
 from .detector import Recipe, train_on_chunks
 from .loop import StepDecay, check_checkpoint_free, write_training_summary
 
@@ -110,7 +110,7 @@ def checkpoint_path(out_dir, variant: str, seed: int = 0, num_matches: int | Non
     :class:`CSCConfig`'s defaults, ``_seed<seed>`` for a seed other than 0."""
     tag = "" if num_matches is None or num_matches == CSCConfig.num_matches else f"_n{num_matches}"
     tag += "" if temperature is None or temperature == CSCConfig.temperature else f"_t{temperature:g}"
-    return Path(out_dir) / f"csc_{variant}{tag}{'' if seed == 0 else f'_seed{seed}'}.pt"
+    return seeded_path(out_dir, f"csc_{variant}{tag}", seed)
 
 
 def new_model(variant: str, voxel_size: float, seed: int, num_matches: int | None = None,

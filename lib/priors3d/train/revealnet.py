@@ -25,12 +25,13 @@ import numpy as np
 from ..data.datasets import ChunkDataset, load_split
 from ..data.prepare import MAX_CHUNK_FRAMES
 from ..data.scan import Scan
-from ..eval.detection import ap_by_completeness, evaluate_completion, forward_time_table, variant_table
+from ..eval.detection import (ap_by_completeness, evaluate_completion, forward_time_table, run_name, seed_summary,
+                              seed_summary_table, variant_table)
 from ..geometry.boxes import boxes_metres_to_voxels
 from ..io import atomic_write_text, write_json
 from ..models.revealnet import STAGES, RevealNet, RevealNetConfig, anchors_from_amodal_boxes
-from ..validation import check_int
-from .checkpoint import load_checkpoint
+from ..validation import check_int, check_seeds
+from .checkpoint import load_checkpoint, seeded_path
 from .completion import decoupled_baselines
 from .detector import Recipe, build_detector, new_detector, train_on_chunks
 from .loop import check_checkpoint_free, write_training_summary
@@ -71,13 +72,16 @@ class RevealNetRecipe(Recipe):
         check_int("num_views", self.num_views, 0)
 
 
+#: The three tables of every evaluated row (:func:`~priors3d.eval.detection.evaluate_completion`).
+TABLES = ("completion", "box", "segmentation")
+
 RECIPES = {"compact": RevealNetRecipe(), "quick": RevealNetRecipe(steps=(6,), lr_decay_steps=2, checkpoint_every=3)}
 
 
 def checkpoint_path(out_dir, variant: str, seed: int = 0) -> Path:
     """``<out>/revealnet_<variant>.pt``; a run with a seed other than 0 (a repeat, to measure the spread
     between runs) is ``revealnet_<variant>_seed<seed>.pt`` beside it."""
-    return Path(out_dir) / f"revealnet_{variant}{'' if seed == 0 else f'_seed{seed}'}.pt"
+    return seeded_path(out_dir, f"revealnet_{variant}", seed)
 
 
 def _check_variant(variant: str) -> dict:
@@ -151,7 +155,7 @@ def load_revealnet(path, enet_path=None, device="cpu") -> RevealNet:
 
 def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
                                 progress: bool = True, sis_variant: str | None = SIS_REFERENCE,
-                                repeat_seeds=(), device="cpu", limit_scans: int | None = None) -> dict:
+                                seeds=(0,), device="cpu", limit_scans: int | None = None) -> dict:
     """Evaluate trained variants on a split's whole scans (:func:`~priors3d.eval.detection.evaluate_completion`)
     and write ``<out_dir>/revealnet_metrics.json`` (per row), ``<out_dir>/revealnet_claims.json`` (the goals,
     :func:`claims`) and ``<out_dir>/revealnet_tables.md`` (Tables 4.1-4.4, the completion AP by completeness of
@@ -161,13 +165,17 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     row "3D-SIS" when its checkpoint exists (its masks are the observed surface only), with the decoupled
     baselines "SC + IS" and "IS + SC" built on it whose networks ``models_dir`` holds
     (:func:`~priors3d.train.completion.decoupled_baselines`); None: no such rows.
-    ``repeat_seeds``: seeds of further runs of the full model (``train revealnet --seed k``), scored as rows
-    "revealnet seed k"; with them the tables end with the goals of Chapter 4 checked against the spread of
-    the full model's seeds (:func:`claims`).
+    ``seeds``: the training seeds of each variant to score (``train revealnet --seed k``), rows named by
+    :func:`~priors3d.eval.detection.run_name` ("revealnet", "revealnet seed 1", ...); with several, the metrics
+    hold each variant's mean and spread (``seeds``), the tables a row per variant's mean (spread), and the
+    goals of Chapter 4 (:func:`claims`) are checked on the means against the spread of the seeds.
     ``device``: where the models run (the scores are computed on the CPU). ``limit_scans``: the first N scans of
     the split only (tests).
     """
     models_dir, out = Path(models_dir), Path(out_dir)
+    seeds = check_seeds("seeds", seeds)
+    for variant in variants:
+        _check_variant(variant)
     scans = load_split(data_dir, split, limit=limit_scans)
     enet = models_dir / "enet.pt"
     results = {}
@@ -176,22 +184,23 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
         results["3D-SIS"] = evaluate_completion(sis, scans, progress=progress, desc=f"evaluate 3D-SIS {sis_variant}")
         for name, baseline in decoupled_baselines(models_dir, sis, device).items():
             results[name] = evaluate_completion(baseline, scans, progress=progress, desc=f"evaluate {name}")
-    runs = [(v, 0) for v in variants] + [("revealnet", int(k)) for k in repeat_seeds]
-    for variant, seed in runs:
-        _check_variant(variant)
-        name = variant if seed == 0 else f"{variant} seed {seed}"
+    for variant, seed in ((v, k) for v in variants for k in seeds):
+        name = run_name(variant, seed)
         model = load_revealnet(checkpoint_path(models_dir, variant, seed), enet_path=enet, device=device)
         results[name] = evaluate_completion(model, scans, progress=progress, desc=f"evaluate RevealNet {name}")
     for r in results.values():
         r["by_completeness"] = (ap_by_completeness(r["instances"], r["completeness"])
                                 if r["completion"] is not None else None)
     out.mkdir(parents=True, exist_ok=True)
-    metrics = {v: {k: (r[k].to_dict() if r[k] is not None else None) for k in ("completion", "box", "segmentation")}
+    metrics = {v: {k: (r[k].to_dict() if r[k] is not None else None) for k in TABLES}
                | {"by_completeness": r["by_completeness"], "seconds_per_scan": r["seconds_per_scan"],
                   "scans": r["scans"]} for v, r in results.items()}
     if "3D-SIS" in metrics:
         metrics["3D-SIS"]["variant"] = sis_variant
-    checked = claims(results, [f"revealnet seed {k}" for k in repeat_seeds])
+    summary = seed_summary(results, TABLES)
+    if len(seeds) > 1:
+        metrics["seeds"] = summary
+    checked = claims(summary)
     write_json(out / "revealnet_metrics.json", metrics)
     write_json(out / "revealnet_claims.json", checked)
     parts = []
@@ -203,6 +212,11 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
             table = variant_table(results, kind, th)
             if table:
                 parts.append(f"### {name}, IoU {th}, {split} scans\n\n{table}\n")
+    spread = seed_summary_table(summary, {"completion": "completion", "box": "amodal detection",
+                                          "segmentation": "segmentation"})
+    if spread:
+        parts.append(f"### Mean over the seeds of each variant (spread: max - min), mAP (%), {split} scans\n\n"
+                     f"{spread}\n")
     parts.append(_completeness_table(results, split))
     parts.append(forward_time_table(results, split))
     parts.append(claims_table(checked, split))
@@ -240,33 +254,35 @@ CLAIMS = (
 )
 
 
-def claims(results: dict, repeats: list[str]) -> list[dict]:
-    """Each of :data:`CLAIMS` whose rows ``results`` holds: the two mAP@0.5 values, their ``gap`` and the
-    ``spread`` of the full model in that table (the largest distance of a repeat in ``repeats`` from the
-    "revealnet" row, None without repeats), and ``verdict``: "holds" / "does not hold", and for a comparison
-    whether the gap "exceeds the seed spread" (``gap > spread``) or is "within the seed spread"."""
-    def map50(row: str, table: str) -> float:
-        result = results[row][table]
-        return float(result.mean[list(result.thresholds).index(0.5)])
+def claims(summary: dict) -> list[dict]:
+    """Each of :data:`CLAIMS` whose rows ``summary`` (:func:`~priors3d.eval.detection.seed_summary`) holds:
+    the mAP@0.5 ``value`` (the row's mean over its seeds), the compared row's mean and the ``gap``, the
+    ``spread`` (the largest max - min over the seeds of the rows involved; None when every row has one seed),
+    and ``verdict``: "holds" / "does not hold", and for a comparison whether the gap "exceeds the seed spread"
+    (``|gap| > spread``) or is "within the seed spread"."""
+    def map50(row: str, table: str) -> tuple[float, float | None]:
+        entry = summary[row]
+        return entry[table][0.5]["mean"], entry[table][0.5]["spread"] if entry["runs"] > 1 else None
 
     checked = []
     for what, table, row, other, floor in CLAIMS:
         needed = [row] + ([other] if other else [])
-        if any(results.get(r, {}).get(table) is None for r in needed):
+        if any(table not in summary.get(r, {}) for r in needed):
             continue
-        value = map50(row, table)
-        reps = [map50(r, table) for r in repeats if results.get(r, {}).get(table) is not None]
-        spread = max(abs(v - value) for v in reps) if reps else None
-        entry = {"claim": what, "table": table, "row": row, "value": value, "spread": spread}
+        value, spread = map50(row, table)
+        entry = {"claim": what, "table": table, "row": row, "value": value, "runs": summary[row]["runs"]}
         if other is None:
-            entry |= {"floor": floor, "verdict": "holds" if value >= floor else "does not hold"}
+            entry |= {"spread": spread, "floor": floor, "verdict": "holds" if value >= floor else "does not hold"}
         else:
-            base = map50(other, table)
+            base, base_spread = map50(other, table)
+            spreads = [x for x in (spread, base_spread) if x is not None]
+            spread = max(spreads) if spreads else None
             gap = value - base
             verdict = "holds" if gap > 0 else "does not hold"
             if spread is not None:
                 verdict += ", beyond the seed spread" if abs(gap) > spread else ", within the seed spread"
-            entry |= {"compared": other, "compared_value": base, "gap": gap, "verdict": verdict}
+            entry |= {"spread": spread, "compared": other, "compared_value": base,
+                      "compared_runs": summary[other]["runs"], "gap": gap, "verdict": verdict}
         checked.append(entry)
     return checked
 
@@ -278,7 +294,8 @@ def claims_table(checked: list[dict], split: str) -> str:
     def pct(v) -> str:
         return "n/a" if v is None or np.isnan(v) else f"{100 * v:.1f}"
 
-    lines = [f"### Goals of Chapter 4, mAP@0.5 (%), {split} scans (spread: the full model's seeds)\n",
+    lines = [f"### Goals of Chapter 4, mAP@0.5 (%), means over seeds, {split} scans (spread: the largest max - min "
+             f"of the rows' seeds)\n",
              "| goal | RevealNet | compared | gap | seed spread | verdict |", "|---|---|---|---|---|---|"]
     for c in checked:
         compared = f"{c['compared']} {pct(c['compared_value'])}" if "compared" in c else f"floor {pct(c['floor'])}"

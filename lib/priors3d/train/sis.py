@@ -25,10 +25,12 @@ import numpy as np
 from ..data.datasets import ChunkDataset, load_split, observed_boxes
 from ..data.scan import Scan
 from ..eval.benchmark_files import ground_truth_ids, write_ground_truth, write_predictions
-from ..eval.detection import evaluate_detector, forward_time_table, variant_table
+from ..eval.detection import (evaluate_detector, forward_time_table, run_name, seed_summary, seed_summary_table,
+                              variant_table)
 from ..io import atomic_write_text, write_json
 from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
-from .checkpoint import load_checkpoint
+from ..validation import check_seeds
+from .checkpoint import load_checkpoint, seeded_path
 from .detector import Recipe, build_detector, new_detector, train_on_chunks
 from .loop import check_checkpoint_free, write_training_summary
 
@@ -56,8 +58,9 @@ class SISRecipe(Recipe):
 RECIPES = {"compact": SISRecipe(), "quick": SISRecipe(steps=(4, 4, 4), lr_decay_steps=4, checkpoint_every=2)}
 
 
-def checkpoint_path(out_dir, variant: str) -> Path:
-    return Path(out_dir) / f"sis_{variant}.pt"
+def checkpoint_path(out_dir, variant: str, seed: int = 0) -> Path:
+    """``<out>/sis_<variant>.pt``; a run with a seed other than 0 is ``sis_<variant>_seed<seed>.pt`` beside it."""
+    return seeded_path(out_dir, f"sis_{variant}", seed)
 
 
 def _check_variant(variant: str) -> tuple[bool, int]:
@@ -85,17 +88,17 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
 
     Args:
         data_dir: a dataset folder (``python -m priors3d make-data``).
-        out_dir: where ``sis_<variant>.pt`` and its training log go.
+        out_dir: where the checkpoint (:func:`checkpoint_path` of ``variant`` and ``seed``) and its training log go.
         variant: one of :data:`VARIANTS`.
         recipe: a :class:`SISRecipe` or the name of one in :data:`RECIPES`.
         enet_path: the trained 2D encoder (``train enet``); required for colour variants.
         seed: fixes anchors' k-means, chunks, sampling and initialisation.
-        resume: continue from ``sis_<variant>.pt`` if it exists (its configuration must match).
+        resume: continue from the checkpoint if it exists (its configuration must match).
         overwrite: without ``resume``, replace an existing checkpoint (otherwise refused).
         limit_scans: train on the first N training scans only (tests).
 
     The loop is :func:`priors3d.train.loop.run_training` with the stages of :data:`STAGES`. The summary (also
-    in ``<out>/sis_<variant>_train.json`` with the per-step ``log``) gives ``train_seconds`` of this call
+    in that path's ``..._train.json`` with the per-step ``log``) gives ``train_seconds`` of this call
     and ``stage_seconds``, the seconds of each stage's forward and backward passes and updates over the
     whole run, resumed parts included (each log row holds its step's ``seconds``; reading the chunks and
     writing checkpoints are left out).
@@ -103,7 +106,7 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     use_color, num_views = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
     out = Path(out_dir)
-    path = checkpoint_path(out, variant)
+    path = checkpoint_path(out, variant, seed)
     check_checkpoint_free(path, resume, overwrite)  # before minutes of loading
     out.mkdir(parents=True, exist_ok=True)
     scans = load_split(data_dir, "train", limit=limit_scans)
@@ -118,7 +121,7 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     run = train_on_chunks(model, dataset, recipe, stages=recipe.stages(), seed=seed,
                           device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
                           overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
-    return write_training_summary(run, out / f"sis_{variant}_train.json", variant=variant,
+    return write_training_summary(run, path.with_name(f"{path.stem}_train.json"), variant=variant, seed=seed,
                                   steps=int(sum(recipe.steps)), checkpoint=str(path))
 
 
@@ -133,36 +136,53 @@ def load_sis(path, enet_path=None, device="cpu") -> SIS3D:
 
 # --- evaluation ---------------------------------------------------------------------------------------------
 def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), split: str = "test",
-                      progress: bool = True, write_benchmark_files: bool = True, device="cpu") -> dict:
+                      progress: bool = True, write_benchmark_files: bool = True, device="cpu",
+                      seeds=(0,)) -> dict:
     """Evaluate trained variants on a split's whole scans; write the tables, metrics and benchmark files.
 
-    Writes ``<out_dir>/sis_metrics.json`` (per-variant APTables and forward timings), ``<out_dir>/sis_tables.md``
-    (the analogues of Tables 3.3 and 3.5 at IoU 0.25 and 0.5, and the forward time by scan size) and, for
-    the last variant, the predictions and ground truth in the ScanNet benchmark format under
-    ``<out_dir>/benchmark/{pred,gt}`` (one line per voxel of the evaluation domain), which ``python -m priors3d eval-instances`` reads. ``device``: where the
-    models run (the scores are computed on the CPU).
+    Writes ``<out_dir>/sis_metrics.json`` (per run: APTables and forward timings; with several ``seeds`` also
+    ``seeds``: each variant's mean and spread, :func:`~priors3d.eval.detection.seed_summary`),
+    ``<out_dir>/sis_tables.md`` (the analogues of Tables 3.3 and 3.5 at IoU 0.25 and 0.5, one row per run,
+    the mean and spread over seeds, and the forward time by scan size) and, for the last variant's first
+    seed, the predictions and ground truth in the ScanNet benchmark format under
+    ``<out_dir>/benchmark/{pred,gt}`` (one line per voxel of the evaluation domain), which ``python -m priors3d
+    eval-instances`` reads. ``seeds``: the training seeds of each variant to score (``train sis --seed``), rows
+    named by :func:`~priors3d.eval.detection.run_name`. ``device``: where the models run (the scores are
+    computed on the CPU).
     """
     models_dir, out = Path(models_dir), Path(out_dir)
+    seeds = check_seeds("seeds", seeds)
+    for variant in variants:
+        _check_variant(variant)
     out.mkdir(parents=True, exist_ok=True)
     scans = load_split(data_dir, split)
     enet = models_dir / "enet.pt"
     results = {}
     for variant in variants:
-        _check_variant(variant)
-        model = load_sis(checkpoint_path(models_dir, variant), enet_path=enet, device=device)
-        results[variant] = evaluate_detector(model, scans, progress=progress, desc=f"evaluate 3D-SIS {variant}")
+        for seed in seeds:
+            name = run_name(variant, seed)
+            model = load_sis(checkpoint_path(models_dir, variant, seed), enet_path=enet, device=device)
+            results[name] = evaluate_detector(model, scans, progress=progress, desc=f"evaluate 3D-SIS {name}")
     if write_benchmark_files and variants:
-        for name, pred, gt in results[variants[-1]]["instances"]:
+        for name, pred, gt in results[run_name(variants[-1], seeds[0])]["instances"]:
             write_predictions(out / "benchmark" / "pred", name, pred)
             write_ground_truth(out / "benchmark" / "gt", name, ground_truth_ids(gt))
     metrics = {v: {"box": r["box"].to_dict(), "mask": r["mask"].to_dict() if r["mask"] else None,
                    "seconds_per_scan": r["seconds_per_scan"], "scans": r["scans"]} for v, r in results.items()}
+    summary = seed_summary(results, ("box", "mask"))
+    if len(seeds) > 1:
+        metrics["seeds"] = summary
     write_json(out / "sis_metrics.json", metrics)
     parts = []
     for kind, name in (("mask", "Instance segmentation AP (mask IoU), cf. Table 3.3"),
                        ("box", "Detection AP (box IoU), cf. Table 3.5")):
         for th in (0.25, 0.5):
             parts.append(f"### {name}, IoU {th}, {split} scans\n\n{variant_table(results, kind, th)}\n")
+    spread = seed_summary_table(summary, {"box": "detection", "mask": "masks"})
+    if spread:
+        parts.append(f"### Mean over the seeds of each variant (spread: max - min), mAP (%), {split} scans\n\n"
+                     f"{spread}\n")
     parts.append(forward_time_table(results, split))
     atomic_write_text(out / "sis_tables.md", "\n".join(parts))
     return results
+
