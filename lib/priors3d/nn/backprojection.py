@@ -132,7 +132,9 @@ def backproject_features(features, depth, poses, K, grid: VoxelGrid, depth_toler
         pixels = voxel_pixels(depth[s:s + step], poses[s:s + step], K, grid, depth_tolerance)
         part = _pool_views(features[s:s + step], pixels, H, W)
         pooled = part if pooled is None else torch.maximum(pooled, part)
-    return pooled.T.reshape(C, *grid.shape)
+    # one 2D transpose into (C, N) order: a strided (C, X, Y, Z) view would make every later copy (stacking a
+    # batch, cropping windows) gather across channels, several times slower on the CPU
+    return pooled.T.contiguous().reshape(C, *grid.shape)
 
 
 class BackProjection(nn.Module):
