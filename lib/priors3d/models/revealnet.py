@@ -69,12 +69,12 @@ class RevealNetConfig(DetectorConfig):
     stream_width: int = 16
     encoder_width: int = 32
     skip_width: int = 16
-    decoder_width: int = 16
+    decoder_width: int = 8  # 16 before 2026-12-17: 0.63x the training time, same accuracy (docs/revealnet.md §2)
     combine_stride: int = 1
     norm: str = "instance"
     # completion (Section 4.4.3; Table 4.11's head width: 64)
     completion_width: int = 8
-    completion_batch: int = 16
+    completion_batch: int = 8  # pairs per chunk; 16 before, with decoder_width (docs/revealnet.md §2)
     completion_iou: float = 0.5
     completion_context: int = 0
     completion_threshold: float = 0.5
