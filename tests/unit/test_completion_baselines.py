@@ -33,7 +33,7 @@ def test_scene_completion_learns_the_union_of_complete_objects(scans):
                               complete_masks=True)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     history = []
-    for _ in range(15):
+    for _ in range(30):  # the 8-channel F5 of RevealNet's lean recipe: loss 0.80 -> 0.49 in 30 steps
         loss = net.losses([sample])["loss_scene"]
         history.append(loss.item())
         opt.zero_grad()
