@@ -37,10 +37,9 @@ def check_int(name: str, value, low: int | None = None, high: int | None = None)
 def check_seeds(name: str, seeds) -> tuple[int, ...]:
     """``seeds`` as a tuple of distinct integers >= 0, at least one; ValueError naming ``name`` otherwise."""
     seeds = tuple(seeds)
-    if not seeds or len(set(seeds)) != len(seeds) or any(isinstance(k, bool) or not isinstance(k, int) or k < 0
-                                                          for k in seeds):
+    if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"{name}={seeds!r}; expected one or more distinct integers >= 0")
-    return seeds
+    return tuple(check_int(f"{name}[{i}]", k, 0) for i, k in enumerate(seeds))
 
 
 def _bounds(low, high) -> str:

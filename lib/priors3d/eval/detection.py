@@ -300,9 +300,9 @@ def seed_summary(results: dict, kinds, thresholds=(0.25, 0.5)) -> dict:
     return summary
 
 
-def seed_summary_table(summary: dict, kinds: dict) -> str:
-    """Markdown: one row per variant with more than one seed, mAP (%) as "mean (spread)" per table and
-    threshold; ``kinds``: kind -> column label. Empty when no variant has repeated seeds."""
+def seed_summary_table(summary: dict, kinds: dict, split: str = "test") -> str:
+    """Markdown section: one row per variant with more than one seed, mAP (%) as "mean (spread)" per table
+    and threshold; ``kinds``: kind -> column label. Empty when no variant has repeated seeds."""
     rows = {v: e for v, e in summary.items() if e["runs"] > 1}
     if not rows:
         return ""
@@ -313,4 +313,5 @@ def seed_summary_table(summary: dict, kinds: dict) -> str:
         cells = [f"{100 * entry[k][th]['mean']:.1f} ({100 * entry[k][th]['spread']:.1f})" if k in entry else "-"
                  for k, _, th in columns]
         lines.append("| " + " | ".join([variant, str(entry["runs"])] + cells) + " |")
-    return "\n".join(lines)
+    return (f"### Mean over the seeds of each variant (spread: max - min), mAP (%), {split} scans\n\n"
+            + "\n".join(lines) + "\n")

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from ..io import atomic_write_bytes
+from ..validation import check_int
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_SCHEMA_VERSION", "CheckpointError", "save_checkpoint",
            "load_checkpoint", "config_differences", "seeded_path"]
@@ -50,8 +51,7 @@ _MISSING = "<missing>"
 def seeded_path(out_dir, stem: str, seed: int = 0) -> Path:
     """``<out>/<stem>.pt`` for seed 0, ``<out>/<stem>_seed<seed>.pt`` otherwise: every trainer's rule, so that
     repeated runs of one configuration (to measure the spread between seeds) sit beside the first."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed={seed!r}; expected an integer >= 0")
+    seed = check_int("seed", seed, 0)
     return Path(out_dir) / f"{stem}{'' if seed == 0 else f'_seed{seed}'}.pt"
 
 

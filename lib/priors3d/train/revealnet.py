@@ -212,11 +212,8 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
             table = variant_table(results, kind, th)
             if table:
                 parts.append(f"### {name}, IoU {th}, {split} scans\n\n{table}\n")
-    spread = seed_summary_table(summary, {"completion": "completion", "box": "amodal detection",
-                                          "segmentation": "segmentation"})
-    if spread:
-        parts.append(f"### Mean over the seeds of each variant (spread: max - min), mAP (%), {split} scans\n\n"
-                     f"{spread}\n")
+    parts.append(seed_summary_table(summary, {"completion": "completion", "box": "amodal detection",
+                                              "segmentation": "segmentation"}, split))
     parts.append(_completeness_table(results, split))
     parts.append(forward_time_table(results, split))
     parts.append(claims_table(checked, split))

@@ -178,11 +178,7 @@ def evaluate_variants(data_dir, models_dir, out_dir, variants=tuple(VARIANTS), s
                        ("box", "Detection AP (box IoU), cf. Table 3.5")):
         for th in (0.25, 0.5):
             parts.append(f"### {name}, IoU {th}, {split} scans\n\n{variant_table(results, kind, th)}\n")
-    spread = seed_summary_table(summary, {"box": "detection", "mask": "masks"})
-    if spread:
-        parts.append(f"### Mean over the seeds of each variant (spread: max - min), mAP (%), {split} scans\n\n"
-                     f"{spread}\n")
+    parts.append(seed_summary_table(summary, {"box": "detection", "mask": "masks"}, split))
     parts.append(forward_time_table(results, split))
-    atomic_write_text(out / "sis_tables.md", "\n".join(parts))
+    atomic_write_text(out / "sis_tables.md", "\n".join(p for p in parts if p))
     return results
-
