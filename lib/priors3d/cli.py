@@ -78,12 +78,14 @@ def _bench_sis_step(args) -> int:
           f"{s['views']} views per chunk, mean of {s['steps']} steps, {s['threads']} torch thread(s); chunk reading "
           f"{result['chunk_reading_s']:.2f} s per step (not in the rows)")
     parts = ("forward", "2D features", "back-projection", "backward_update", "step")
-    print(f"{'mode':<34}" + "".join(f"{p.replace('_', ' + '):>19}" for p in parts))
+    print(f"{'mode':<48}" + "".join(f"{p.replace('_', ' + '):>19}" for p in parts))
     for mode, m in result["modes"].items():
-        print(f"{mode:<34}" + "".join(f"{m[p]:>19.3f}" for p in parts))
+        print(f"{mode:<48}" + "".join(f"{m[p]:>19.3f}" for p in parts))
     r = result["ratios"]
     print(f"step ratios: colour / geo {r['colour_computed_over_geo']:.2f} (features computed), "
-          f"{r['colour_cached_over_geo']:.2f} (cached); computed / cached {r['computed_over_cached']:.2f}")
+          f"{r['colour_cached_over_geo']:.2f} (cached); computed / cached {r['computed_over_cached']:.2f}; "
+          f"default layout / channels-last: geo {r['geo_default_over_channels_last']:.2f}, "
+          f"colour {r['colour_default_over_channels_last']:.2f}")
     w = result["whole_scan_colour_volume_s"]
     print(f"colour volume of the whole scan {s['whole_scan']} with its {s['whole_scan_frames']} frames: {w['computed']:.3f} s "
           f"computed, {w['cached']:.3f} s cached (ratio {result['whole_scan_computed_over_cached']:.2f})")

@@ -215,6 +215,15 @@ def test_views_per_batch_and_module_give_the_same_result():
                        backproject_features(features, depth, poses, K, grid, depth_tolerance=0.3))
 
 
+def test_the_channels_last_volume_is_the_same_volume_with_the_channels_innermost():
+    depth, poses, K, grid = plane_views(3, num_views=4)
+    features = torch.randn(4, 6, 4, 5, generator=torch.Generator().manual_seed(2))
+    default = backproject_features(features, depth, poses, K, grid)
+    last = backproject_features(features, depth, poses, K, grid, channels_last=True)
+    assert torch.equal(last, default) and default.is_contiguous()
+    assert last.stride(0) == 1 and last.movedim(0, -1).is_contiguous()  # (X, Y, Z, C) rows in memory
+
+
 def test_gradient_flows_to_the_winning_view_and_matches_the_reference():
     depth, poses, K, grid = plane_views(0, num_views=3)
     small = grid.crop((1, 1, 0), (5, 4, 3))

@@ -4,6 +4,7 @@ digest, equal with and without the cache, invalidated when the encoder changes."
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from priors3d.data.datasets import detection_sample, load_split
@@ -86,7 +87,10 @@ def test_the_step_benchmark_reports_every_part_of_a_step(tmp_path, capsys):
     assert main(["bench", "sis-step", "--data-dir", str(SAMPLE), "--steps", "1", "--variant", "geo+3views",
                  "--json", str(tmp_path / "step.json")]) == 0
     result = json.loads((tmp_path / "step.json").read_text())
-    assert set(result["modes"]) == {"geo", "geo+3views, features computed", "geo+3views, features cached"}
+    assert set(result["modes"]) == {"geo", "geo, default layout", "geo+3views, features computed",
+                                    "geo+3views, features cached", "geo+3views, features cached, default layout"}
+    assert result["ratios"]["geo_default_over_channels_last"] == pytest.approx(
+        result["modes"]["geo, default layout"]["step"] / result["modes"]["geo"]["step"])
     geo, computed = result["modes"]["geo"], result["modes"]["geo+3views, features computed"]
     assert geo["2D features"] == geo["back-projection"] == 0.0 < computed["2D features"]
     assert all(m["step"] == m["forward"] + m["backward_update"] > 0 for m in result["modes"].values())
@@ -106,4 +110,5 @@ def test_the_main_job_profiles_a_step_into_its_report(tmp_path):
                "steps": {}, "notebooks": {}, "bench_sis_step": read_json(tmp_path / "bench_sis_step.json")}
     report = rep.render_report(metrics)
     assert "## Where a 3D-SIS training step's time goes" in report
-    assert report.count("| geo+5views, features ") == 2 and "| geo | " in report
+    assert report.count("| geo+5views, features ") == 3 and "| geo | " in report
+    assert "Default layout / channels-last per step: geo " in report

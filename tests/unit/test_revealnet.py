@@ -13,7 +13,7 @@ from priors3d.data.prepare import make_chunk
 from priors3d.eval.detection import evaluate_completion
 from priors3d.models.revealnet import (Completions, RevealNet, RevealNetBackbone, RevealNetConfig,
                                        anchors_from_amodal_boxes, proxy_target)
-from priors3d.nn.blocks import MAX_IMPLICIT_PADDING, Bottleneck3d, PaddedConv3d, conv3d
+from priors3d.nn.blocks import MAX_IMPLICIT_PADDING, Bottleneck3d, PaddedConv3d, conv3d, stack_channels_last
 from priors3d.nn.mask import CompletionHead, box_logits, box_window, mask_targets
 from priors3d.train import revealnet as rn_train
 from priors3d.train.checkpoint import CheckpointError
@@ -71,16 +71,21 @@ def test_completion_head_follows_table_4_11():
     assert head(x).shape == (1, 8, 7, 5, 6)  # every convolution keeps the resolution
 
 
-@pytest.mark.parametrize("kernel", [3, 7, 9, 11])
-def test_wide_kernels_pad_their_input_first_with_the_values_of_a_padded_convolution(kernel):
+@pytest.mark.parametrize("kernel", [1, 3, 7, 9, 11])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_convolutions_have_the_values_of_a_padded_convolution_in_either_layout(kernel, channels_last):
+    """Wide kernels pad their input first; a pointwise kernel of a channels-last input is one matrix product."""
     torch.manual_seed(0)
     conv = conv3d(5, 3, kernel)
     assert isinstance(conv, PaddedConv3d) == (kernel // 2 > MAX_IMPLICIT_PADDING)
     reference = nn.Conv3d(5, 3, kernel, padding=kernel // 2)
     reference.load_state_dict(conv.state_dict())  # the same parameters under the same names
-    x = torch.randn(2, 5, 6, 9, 4, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(2, 5, 6, 9, 4, dtype=torch.float64)
+    x = (stack_channels_last(list(x)) if channels_last else x).requires_grad_()
     conv, reference = conv.double(), reference.double()
     out, expected = conv(x), reference(x)
+    if kernel == 1 and channels_last:
+        assert out.is_contiguous(memory_format=torch.channels_last_3d)  # the layout is kept
     assert out.shape == (2, 3, 6, 9, 4)  # 'same' padding: the resolution is kept
     torch.testing.assert_close(out, expected)
     # and the same gradients for the input, the kernel and the bias

@@ -78,6 +78,25 @@ def test_roi_pool_gradient_reaches_only_bin_maxima():
     assert (features.grad > 0).sum() < features.numel() / 2
 
 
+def test_roi_pool_gradient_passes_gradcheck_and_is_the_same_on_two_threads():
+    gen = torch.Generator().manual_seed(2)
+    features = torch.randn(2, 3, 5, 4, 6, dtype=torch.float64, generator=gen, requires_grad=True)
+    lo = torch.rand(9, 3, generator=gen, dtype=torch.float64) * 16
+    boxes = torch.cat([lo, lo + 2 + torch.rand(9, 3, generator=gen, dtype=torch.float64) * 10], 1)
+    batch_index = torch.tensor([0, 1, 0, 1, 0, 0, 1, 1, 0])  # overlapping RoIs share maxima
+    assert torch.autograd.gradcheck(lambda f: roi_pool_3d(f, boxes, batch_index, 0.25, 2), (features,))
+    g = torch.randn(9, 3, 2, 2, 2, dtype=torch.float64, generator=gen)
+    previous = torch.get_num_threads()
+    grads = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            grads.append(torch.autograd.grad(roi_pool_3d(features, boxes, batch_index, 0.25, 2), features, g)[0])
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(grads[0], grads[1])
+
+
 def test_roi_pool_validates_inputs():
     f = torch.zeros(1, 2, 4, 4, 4)
     with pytest.raises(ValueError, match="batch_index"):

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from priors3d.data.datasets import (ChunkDataset, detection_sample, geometry_input, load_split, observed_boxes,
                                     split_paths)
@@ -13,6 +14,7 @@ from priors3d.data.prepare import make_chunk
 from priors3d.eval.detection import predicted_instances, scan_instances
 from priors3d.geometry.boxes import boxes_voxels_to_metres
 from priors3d.models.sis import SIS3D, STAGES, Detections, SISConfig, anchors_from_boxes
+from priors3d.nn.blocks import BatchNorm3d, stack_channels_last
 from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets, merge_windows
 from priors3d.train import sis as sis_train
 from priors3d.train.checkpoint import load_checkpoint
@@ -209,6 +211,46 @@ def test_model_fits_one_chunk_and_predicts(scans):
         outside = mask.clone()
         outside[tuple(slice(a, b) for a, b in zip(lo, hi))] = False
         assert not outside.any()
+
+
+def test_the_channels_last_layout_changes_no_loss_and_no_gradient(scans):
+    model = geo_model(scans)
+    twin = geo_model(scans)
+    twin.channels_last_geometry = twin.channels_last_color = False
+    assert SIS3D.channels_last_geometry and torch.equal(next(model.parameters()), next(twin.parameters()))
+    sample = detection_sample(make_chunk(scans[0], (0, 0, 0), (20, 20, 28), max_frames=0))
+    results = []
+    for m in (model, twin):
+        losses = m.losses([sample, sample], "mask", generator=torch.Generator().manual_seed(0))
+        grads = torch.autograd.grad(sum(losses.values()), [p for p in m.parameters()])
+        results.append(({k: v.item() for k, v in losses.items()}, grads))
+    (losses, grads), (twin_losses, twin_grads) = results
+    assert losses.keys() == twin_losses.keys()
+    for key in losses:
+        assert losses[key] == pytest.approx(twin_losses[key], rel=1e-4, abs=1e-6), key
+    # float32 sums in another order: the whole gradient agrees to float rounding (1.5e-3 apart with torch's
+    # own channels-last BatchNorm kernel, whose one-pass variance loses digits)
+    got, want = (torch.cat([g.flatten() for g in gs]) for gs in (grads, twin_grads))
+    assert ((got - want).norm() / want.norm()).item() < 1e-5
+
+
+def test_channels_last_batch_norm_keeps_the_values_gradients_and_running_statistics():
+    torch.manual_seed(0)
+    norm, reference = BatchNorm3d(5).double(), nn.BatchNorm3d(5).double()
+    x = torch.randn(2, 5, 4, 6, 3, dtype=torch.float64) * 0.05 + 20  # a large mean against the spread
+    last = stack_channels_last(list(x)).requires_grad_()
+    for _ in range(2):  # the running statistics after two steps
+        out, expected = norm(last), reference(last)
+    assert out.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(out, expected)
+    g = torch.randn_like(out)
+    for a, b in zip(torch.autograd.grad(out, (last, norm.weight, norm.bias), g),
+                    torch.autograd.grad(expected, (last, reference.weight, reference.bias), g)):
+        torch.testing.assert_close(a, b)
+    for key, value in reference.state_dict().items():
+        torch.testing.assert_close(norm.state_dict()[key], value)
+    norm.eval()
+    torch.testing.assert_close(norm(last), reference.eval()(last))
 
 
 def test_batched_losses_need_one_shape(scans):

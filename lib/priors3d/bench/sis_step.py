@@ -2,15 +2,20 @@
 
 One step of the mask stage (every loss of Section 3.6) on ``batch`` training chunks, timed for the geometry
 variant and for a colour variant whose 2D features are computed at every step against read from a warm
-:class:`~priors3d.nn.frame_features.FrameFeatureCache`. The chunks are drawn once before timing (reading
-them is timed apart). The colour parts of the forward pass, the 2D features and their back-projection, are
-timed by running the same calls on the step's chunks once more, right after the step. It also times the
-colour volume of one whole scan with all its frames (the first training scan), what every evaluation
-computes per test scan and variant. The encoder has random weights: the cost does not depend on them.
+:class:`~priors3d.nn.frame_features.FrameFeatureCache`, each in the network's channels-last layout and in
+torch's default layout (``SIS3D.channels_last_geometry`` and ``channels_last_color``, ``docs/3d-sis.md`` section 4). The models of the modes
+start from the same weights and take their steps in turn (step t of every mode, in a rotated order, before
+step t + 1), so a machine whose speed drifts slows every mode alike. The chunks are drawn once before
+timing (reading them is timed apart). The colour parts of the forward pass, the 2D features and their
+back-projection, are timed by running the same calls on the step's chunks once more, right after the step.
+It also times the colour volume of one whole scan with all its frames (the first training scan), what
+every evaluation computes per test scan and variant. The encoder has random weights: the cost does not
+depend on them.
 """
 
 from __future__ import annotations
 
+import copy
 import tempfile
 import time
 
@@ -43,27 +48,38 @@ def _colour_parts(model, chunk) -> tuple[float, float]:
     return features_s, projection_s
 
 
-def _time_steps(model, samples, batch: int, steps: int) -> dict:
-    """Mean seconds per step: forward pass (and its colour parts), backward + update, the whole step."""
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    model.train()
-    totals = dict.fromkeys(("forward", "2D features", "back-projection", "backward_update"), 0.0)
+def _time_steps(models: dict, samples, batch: int, steps: int) -> dict:
+    """Mean seconds per step of each model in ``models`` (mode name -> SIS3D), their steps interleaved: the
+    forward pass (and its colour parts), backward + update, the whole step."""
+    optimizers = {mode: torch.optim.Adam([p for p in m.parameters() if p.requires_grad], lr=1e-4)
+                  for mode, m in models.items()}
+    parts = ("forward", "2D features", "back-projection", "backward_update")
+    totals = {mode: dict.fromkeys(parts, 0.0) for mode in models}
+    order = list(models)
     for t in range(steps + 1):  # step 0 warms up (allocations, the cache's first pass)
         chunk = samples[(t * batch) % len(samples):][:batch]
-        start = time.perf_counter()
-        losses = model.losses(chunk, "mask", generator=torch.Generator().manual_seed(t))
-        middle = time.perf_counter()
-        optimizer.zero_grad(set_to_none=True)
-        sum(losses.values()).backward()
-        optimizer.step()
-        end = time.perf_counter()
-        if t:
-            features_s, projection_s = _colour_parts(model, chunk)
-            for key, value in (("forward", middle - start), ("backward_update", end - middle),
-                               ("2D features", features_s), ("back-projection", projection_s)):
-                totals[key] += value
-    mean = {k: v / steps for k, v in totals.items()}
-    return {**mean, "step": mean["forward"] + mean["backward_update"]}
+        for mode in order[t % len(order):] + order[:t % len(order)]:
+            model, optimizer = models[mode].train(), optimizers[mode]
+            start = time.perf_counter()
+            losses = model.losses(chunk, "mask", generator=torch.Generator().manual_seed(t))
+            middle = time.perf_counter()
+            optimizer.zero_grad(set_to_none=True)
+            sum(losses.values()).backward()
+            optimizer.step()
+            end = time.perf_counter()
+            if t:
+                features_s, projection_s = _colour_parts(model, chunk)
+                for key, value in zip(parts, (middle - start, features_s, projection_s, end - middle)):
+                    totals[mode][key] += value
+    means = {mode: {k: v / steps for k, v in total.items()} for mode, total in totals.items()}
+    return {mode: {**m, "step": m["forward"] + m["backward_update"]} for mode, m in means.items()}
+
+
+def _default_layout(model):
+    """A copy of ``model`` (same weights) that runs in torch's default memory layout."""
+    twin = copy.deepcopy(model)
+    twin.channels_last_geometry = twin.channels_last_color = False
+    return twin
 
 
 def run_sis_step_benchmark(data_dir=None, variant: str = "geo+5views", steps: int = 5, batch: int = 2,
@@ -99,10 +115,12 @@ def run_sis_step_benchmark(data_dir=None, variant: str = "geo+5views", steps: in
         geo = SIS3D(SISConfig(**config, use_color=False))
         colour = SIS3D(SISConfig(**config, use_color=True, color_channels=encoder.feature_channels), encoder)
         with tempfile.TemporaryDirectory() as folder:
-            modes = {"geo": _time_steps(geo, chunks, batch, steps),
-                     f"{variant}, features computed": _time_steps(colour, chunks, batch, steps)}
-            colour.use_feature_cache(FrameFeatureCache(folder))
-            modes[f"{variant}, features cached"] = _time_steps(colour, chunks, batch, steps)
+            cached = copy.deepcopy(colour).use_feature_cache(FrameFeatureCache(folder))
+            models = {"geo": geo, "geo, default layout": _default_layout(geo),
+                      f"{variant}, features computed": colour, f"{variant}, features cached": cached,
+                      f"{variant}, features cached, default layout": _default_layout(cached)}
+            modes = _time_steps(models, chunks, batch, steps)
+            colour.use_feature_cache(cached.feature_cache)
             whole = detection_sample(whole_scan)
             scan_seconds = {}
             for name, cache in (("computed", None), ("cached", colour.feature_cache)):
@@ -114,12 +132,15 @@ def run_sis_step_benchmark(data_dir=None, variant: str = "geo+5views", steps: in
     finally:
         torch.set_num_threads(previous)
     computed, cached = modes[f"{variant}, features computed"], modes[f"{variant}, features cached"]
+    cached_default = modes[f"{variant}, features cached, default layout"]
     return {"settings": {"variant": variant, "views": views, "steps": steps, "batch": batch, "threads": threads,
                          "chunk_shape": list(chunks[0].geometry.shape[1:]), "scans": scans,
                          "whole_scan": whole_scan.name, "whole_scan_frames": int(whole_scan.num_frames)},
             "chunk_reading_s": read, "modes": modes,
             "ratios": {"colour_computed_over_geo": computed["step"] / modes["geo"]["step"],
                        "colour_cached_over_geo": cached["step"] / modes["geo"]["step"],
-                       "computed_over_cached": computed["step"] / cached["step"]},
+                       "computed_over_cached": computed["step"] / cached["step"],
+                       "geo_default_over_channels_last": modes["geo, default layout"]["step"] / modes["geo"]["step"],
+                       "colour_default_over_channels_last": cached_default["step"] / cached["step"]},
             "whole_scan_colour_volume_s": scan_seconds,
             "whole_scan_computed_over_cached": scan_seconds["computed"] / scan_seconds["cached"]}

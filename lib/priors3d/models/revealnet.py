@@ -165,6 +165,10 @@ class RevealNet(ColorDetector):
         color_encoder: the frozen 2D encoder (required when ``config.use_color``), kept in eval mode.
     """
 
+    # the colour volume channels-last: no transpose after back-projection, a faster first colour convolution;
+    # the InstanceNorm after it returns torch's default layout, which the rest of the network keeps
+    channels_last_color = True
+
     def __init__(self, config: RevealNetConfig, color_encoder: nn.Module | None = None):
         super().__init__(config, color_encoder)
         self.backbone = RevealNetBackbone(config)
@@ -182,9 +186,7 @@ class RevealNet(ColorDetector):
         shapes = {tuple(s.geometry.shape[1:]) for s in samples}
         if len(shapes) != 1:
             raise ValueError(f"samples must share one volume shape to be batched, got {sorted(shapes)}")
-        geometry = torch.stack([s.geometry for s in samples])
-        colors = [self.color_volume(s) for s in samples]
-        color = None if colors[0] is None else torch.stack(colors)
+        geometry, color = self.input_volumes(samples)
         return self.backbone(geometry, color), shapes.pop()
 
     # --- training -------------------------------------------------------------------------------------

@@ -133,6 +133,10 @@ class SIS3D(ColorDetector):
             and receives no gradient (Section 3.5.1; the public code freezes it too).
     """
 
+    # the whole network runs channels-last (its BatchNorm and convolutions keep the layout): 0.82-0.87x the
+    # step time of torch's default layout on the CPU (docs/3d-sis.md section 4)
+    channels_last_geometry = channels_last_color = True
+
     def __init__(self, config: SISConfig, color_encoder: nn.Module | None = None):
         super().__init__(config, color_encoder)
         self.backbone = SISBackbone(config)
@@ -166,9 +170,7 @@ class SIS3D(ColorDetector):
         if len(shapes) != 1:
             raise ValueError(f"samples must share one volume shape to be batched, got {sorted(shapes)}")
         shape = shapes.pop()
-        geometry = torch.stack([s.geometry for s in samples])
-        colors = [self.color_volume(s) for s in samples]
-        color = None if colors[0] is None else torch.stack(colors)
+        geometry, color = self.input_volumes(samples)
         features = self.backbone(geometry, color)
         proposals, losses = self.rpn(features, shape, [s.boxes for s in samples], generator=generator)
         if stage == "rpn":
@@ -176,14 +178,16 @@ class SIS3D(ColorDetector):
         losses.update(self.roi_head.losses(features, proposals, [s.boxes for s in samples],
                                            [s.labels for s in samples], generator=generator))
         if stage == "mask":
-            terms = [self._mask_loss(s, c, p.boxes, generator)
-                     for s, c, p in zip(samples, colors, proposals)]
+            colors = [None] * len(samples) if color is None else list(color)
+            terms = [self._mask_loss(s, g, c, p.boxes, generator)
+                     for s, g, c, p in zip(samples, geometry, colors, proposals)]
             losses["loss_mask"] = torch.stack(terms).mean()
         return losses
 
-    def _mask_loss(self, sample, color, proposal_boxes, generator) -> torch.Tensor:
+    def _mask_loss(self, sample, geometry, color, proposal_boxes, generator) -> torch.Tensor:
         """BCE of the class channel on boxes with IoU >= mask_iou to an object, plus the objects' own boxes,
-        with object voxels weighted ``mask_pos_weight`` against empty ones (``docs/3d-sis.md``)."""
+        with object voxels weighted ``mask_pos_weight`` against empty ones (``docs/3d-sis.md``).
+        geometry (2, X, Y, Z) and color (C, X, Y, Z) or None: the sample's network inputs."""
         cfg = self.config
         gt = sample.boxes
         if len(gt) == 0:
@@ -194,7 +198,7 @@ class SIS3D(ColorDetector):
         if len(keep) > cfg.mask_batch:
             keep = keep[torch.randperm(len(keep), generator=generator)[:cfg.mask_batch]]
         boxes, matched = candidates[keep], matched[keep]
-        logits = box_mask_logits(self.mask_backbone, sample.geometry, color, boxes, sample.labels[matched])
+        logits = box_mask_logits(self.mask_backbone, geometry, color, boxes, sample.labels[matched])
         targets = mask_targets(boxes, gt, matched, sample.instance)
         pos_weight = sample.geometry.new_tensor(cfg.mask_pos_weight)
         terms = [F.binary_cross_entropy_with_logits(l, t, pos_weight=pos_weight)
@@ -215,17 +219,16 @@ class SIS3D(ColorDetector):
         self.eval()
         try:
             cfg = self.config
-            geometry = sample.geometry[None]
-            color = self.color_volume(sample)
-            features = self.backbone(geometry, None if color is None else color[None])
+            geometry, color = self.input_volumes([sample])
+            features = self.backbone(geometry, color)
             shape = tuple(sample.geometry.shape[1:])
             proposals, _ = self.rpn(features, shape)
             boxes, labels, scores = self.roi_head.predict(features, proposals, shape)[0]
             masks = None
             if with_masks:
                 masks = torch.zeros((len(boxes),) + shape, dtype=torch.bool, device=geometry.device)
-                for d, (lo, crop) in enumerate(box_mask_logits(self.mask_backbone, sample.geometry, color,
-                                                               boxes, labels)):
+                for d, (lo, crop) in enumerate(box_mask_logits(self.mask_backbone, geometry[0],
+                                                               None if color is None else color[0], boxes, labels)):
                     if crop.numel():
                         region = tuple(slice(l, l + n) for l, n in zip(lo, crop.shape))
                         masks[d][region] = torch.sigmoid(crop) > cfg.mask_threshold

@@ -88,13 +88,12 @@ def _pool_views(features: torch.Tensor, pixels: torch.Tensor, height: int, width
     gathered = rows[view * (h * w) + cell]  # (P, C): one row per visible (view, voxel) pair
     # a voxel missed by at least one view starts from that view's 0; one seen by all starts from -inf
     seen_by = torch.bincount(voxel, minlength=N)
-    start = torch.where(seen_by < V, 0.0, -math.inf).to(features.dtype)
-    start = start[:, None].expand(N, C).contiguous()
-    return start.scatter_reduce(0, voxel[:, None].expand(-1, C), gathered, "amax", include_self=True)
+    pooled = features.new_zeros((N, C)).masked_fill_((seen_by == V)[:, None], -math.inf)
+    return pooled.scatter_reduce_(0, voxel[:, None].expand(-1, C), gathered, "amax", include_self=True)
 
 
 def backproject_features(features, depth, poses, K, grid: VoxelGrid, depth_tolerance: float | None = None,
-                         views_per_batch: int | None = None) -> torch.Tensor:
+                         views_per_batch: int | None = None, channels_last: bool = False) -> torch.Tensor:
     """Back-project per-view 2D feature maps onto ``grid`` and max-pool over views (Sections 3.5.1, 4.4.1).
 
     See the module docstring for the rule (visible voxels take their pixel's feature cell, every view
@@ -111,6 +110,8 @@ def backproject_features(features, depth, poses, K, grid: VoxelGrid, depth_toler
         depth_tolerance: metres (> 0) of the depth consistency test; default ``grid.voxel_size``.
         views_per_batch: None projects all views at once; k > 0 projects k views at a time and keeps a
             running max (same result; k = 1 is the sequential baseline of Section 4.8).
+        channels_last: return the volume stored with the channels innermost (a view of the pooled
+            (voxels, C) rows, no copy; :func:`~priors3d.nn.blocks.stack_channels_last`) instead of contiguous.
     Returns:
         (C, X, Y, Z) tensor of ``features``' dtype and device; all zeros when V == 0.
     Raises:
@@ -132,8 +133,10 @@ def backproject_features(features, depth, poses, K, grid: VoxelGrid, depth_toler
         pixels = voxel_pixels(depth[s:s + step], poses[s:s + step], K, grid, depth_tolerance)
         part = _pool_views(features[s:s + step], pixels, H, W)
         pooled = part if pooled is None else torch.maximum(pooled, part)
-    # one 2D transpose into (C, N) order: a strided (C, X, Y, Z) view would make every later copy (stacking a
-    # batch, cropping windows) gather across channels, several times slower on the CPU
+    if channels_last:
+        return pooled.reshape(*grid.shape, C).permute(3, 0, 1, 2)
+    # one 2D transpose into (C, N) order: a strided (C, X, Y, Z) view would make every later copy into the
+    # default layout (stacking a batch, cropping windows) gather across channels, several times slower
     return pooled.T.contiguous().reshape(C, *grid.shape)
 
 
@@ -169,7 +172,7 @@ def freeze_encoder(encoder: nn.Module) -> nn.Module:
 
 
 def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_tolerance: float | None = None,
-                        cache=None) -> torch.Tensor:
+                        cache=None, channels_last: bool = False) -> torch.Tensor:
     """(C, X, Y, Z) float32 back-projected features of a detection sample's frames (all zeros without frames).
 
     Args:
@@ -179,6 +182,7 @@ def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_toleran
         channels: C, the encoder's feature channels. depth_tolerance: as :func:`backproject_features`.
         cache: a :class:`~priors3d.nn.frame_features.FrameFeatureCache` that keeps each frame's features;
             None computes them (:func:`~priors3d.nn.frame_features.frame_features`: the same values).
+        channels_last: the volume's memory layout, as :func:`backproject_features`.
     """
     X, Y, Z = sample.geometry.shape[1:]
     device = sample.geometry.device
@@ -187,7 +191,7 @@ def sample_color_volume(encoder: nn.Module, sample, channels: int, depth_toleran
     with torch.no_grad():
         features = encoder_features(encoder, sample.color, cache)
         volume = backproject_features(features, sample.depth, sample.poses, sample.intrinsics, sample.grid,
-                                      depth_tolerance=depth_tolerance)
+                                      depth_tolerance=depth_tolerance, channels_last=channels_last)
     return volume.float()
 
 

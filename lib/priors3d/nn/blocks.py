@@ -14,7 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["NORMS", "norm3d", "conv3d", "PaddedConv3d", "conv_relu", "Bottleneck3d", "receptive_radius"]
+__all__ = ["NORMS", "norm3d", "stack_channels_last", "Conv3d", "BatchNorm3d", "conv3d", "PaddedConv3d", "conv_relu",
+           "Bottleneck3d", "receptive_radius"]
 
 #: Normalisations of the blocks: none, BatchNorm3d, InstanceNorm3d (affine).
 NORMS = (None, "batch", "instance")
@@ -25,10 +26,96 @@ def norm3d(norm: str | None, channels: int) -> list[nn.Module]:
     if norm not in NORMS:
         raise ValueError(f"norm={norm!r} is not a normalisation; expected one of {NORMS}")
     if norm == "batch":
-        return [nn.BatchNorm3d(channels)]
+        return [BatchNorm3d(channels)]
     if norm == "instance":
         return [nn.InstanceNorm3d(channels, affine=True)]
     return []
+
+
+def stack_channels_last(volumes) -> torch.Tensor:
+    """Volumes (C, X, Y, Z), one shape, as a batch (B, C, X, Y, Z) stored channels-last
+    (``torch.channels_last_3d``: the channels innermost in memory), in one copy.
+
+    Why: on the CPU, oneDNN convolves a channels-last volume faster than the default layout and keeps the
+    layout in its output (BatchNorm, ReLU, max pooling and ``torch.cat`` keep it too); measured for a
+    3D-SIS training step in ``docs/3d-sis.md`` section 4. ``torch.stack`` itself returns the default layout
+    whatever its inputs' (and gathers across channels to make it from channels-last volumes).
+    """
+    return torch.stack([v.movedim(0, -1) for v in volumes]).movedim(-1, 1)
+
+
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that computes a 1 x 1 x 1 convolution of a channels-last input (:func:`stack_channels_last`)
+    as one matrix product over the channels, keeping the layout; any other input or kernel is
+    ``nn.Conv3d``'s own. Same parameters, state dict and values (to float rounding).
+
+    Why: for a pointwise kernel on one thread, torch takes its own unfused path (not oneDNN), which
+    converts a channels-last input to the default layout and back; read channels-last, the volume already
+    is the (voxels, channels) matrix of that product.
+    """
+
+    def forward(self, x):
+        pointwise = (self.kernel_size == (1, 1, 1) and self.stride == (1, 1, 1) and self.groups == 1
+                     and self.padding == (0, 0, 0) and self.dilation == (1, 1, 1))
+        if pointwise and x.dim() == 5 and x.stride(1) == 1:
+            y = F.linear(x.permute(0, 2, 3, 4, 1), self.weight.flatten(1), self.bias)
+            return y.permute(0, 4, 1, 2, 3)
+        return super().forward(x)
+
+
+class _ChannelsLastBatchNorm(torch.autograd.Function):
+    """Training-mode batch normalisation of a channels-last (B, C, X, Y, Z) input with two-pass batch
+    statistics (the mean, then the mean squared deviation from it, over the (voxels, C) rows that the layout
+    stores), applied as an eval-mode ``F.batch_norm`` with them, and torch's own backward kernel given those
+    statistics. Returns (y, mean, biased variance)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, eps):
+        rows = x.permute(0, 2, 3, 4, 1).reshape(-1, x.shape[1])  # a view: x is channels-last
+        mean = rows.mean(0)
+        var = (rows - mean).square_().mean(0)
+        invstd = torch.rsqrt(var + eps)
+        ctx.eps = eps
+        ctx.save_for_backward(x, weight, mean, invstd)
+        ctx.mark_non_differentiable(mean, var)
+        return F.batch_norm(x, mean, var, weight, bias, False, 0.0, eps), mean, var
+
+    @staticmethod
+    def backward(ctx, grad, _mean_grad, _var_grad):
+        x, weight, mean, invstd = ctx.saved_tensors
+        wanted = [ctx.needs_input_grad[0], weight is not None and ctx.needs_input_grad[1],
+                  ctx.needs_input_grad[2]]
+        grad_x, grad_w, grad_b = torch.ops.aten.native_batch_norm_backward(
+            grad.contiguous(memory_format=torch.channels_last_3d), x, weight, None, None, mean, invstd, True,
+            ctx.eps, wanted)
+        return grad_x, grad_w, grad_b, None
+
+
+class BatchNorm3d(nn.BatchNorm3d):
+    """``nn.BatchNorm3d`` that, in training on the CPU, normalises a channels-last input
+    (:func:`stack_channels_last`) with numerically stable batch statistics; any other input is
+    ``nn.BatchNorm3d``'s own. Same parameters, buffers and state dict.
+
+    Why: torch's channels-last BatchNorm kernel on the CPU computes the variance in one pass, which loses
+    digits when a channel's mean is large against its spread (relative error 3e-5 of the output at mean /
+    std = 20, against 5e-7 in the default layout, float32). Through 3D-SIS's BatchNorm layers that put the
+    gradient of a training step 1.5e-3 (relative norm) away from a float64 pass, against 1e-6 in the
+    default layout; with these statistics it is 1.1e-6 (``tests/unit/test_sis.py``).
+    """
+
+    def forward(self, x):
+        if not (self.training and x.device.type == "cpu" and x.dim() == 5 and not x.is_contiguous()
+                and x.is_contiguous(memory_format=torch.channels_last_3d)
+                and self.track_running_stats and self.running_mean is not None):
+            return super().forward(x)
+        y, mean, var = _ChannelsLastBatchNorm.apply(x, self.weight, self.bias, self.eps)
+        with torch.no_grad():  # the running statistics as nn.BatchNorm3d keeps them (unbiased variance)
+            n = x.numel() // x.shape[1]
+            self.num_batches_tracked.add_(1)
+            m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+            self.running_mean.lerp_(mean, m)
+            self.running_var.lerp_(var * n / max(n - 1, 1), m)
+        return y
 
 
 #: Largest 'same' padding left to the convolution itself; wider kernels pad their input first (PaddedConv3d).
@@ -93,13 +180,13 @@ class PaddedConv3d(nn.Conv3d):
         return _SameConv3d.apply(x, self.weight, self.bias, self.padding)
 
 
-def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> nn.Conv3d:
-    """A 3D convolution with 'same' padding for odd kernels (none for even kernels, which downsample);
-    a :class:`PaddedConv3d` when that padding exceeds :data:`MAX_IMPLICIT_PADDING`."""
+def conv3d(in_channels: int, out_channels: int, kernel: int = 3, stride: int = 1) -> Conv3d:
+    """A 3D convolution (:class:`Conv3d`) with 'same' padding for odd kernels (none for even kernels, which
+    downsample); a :class:`PaddedConv3d` when that padding exceeds :data:`MAX_IMPLICIT_PADDING`."""
     padding = kernel // 2 if kernel % 2 == 1 else 0
     if padding > MAX_IMPLICIT_PADDING:
         return PaddedConv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
-    return nn.Conv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
+    return Conv3d(in_channels, out_channels, kernel, stride=stride, padding=padding)
 
 
 def _normed(conv: nn.Module, norm: str | None) -> list[nn.Module]:

@@ -21,6 +21,7 @@ from ..classes import NUM_THINGS
 from ..geometry.boxes import BoxCoder
 from ..io import JsonConfig
 from .backprojection import freeze_encoder, sample_color_volume
+from .blocks import stack_channels_last
 from .roi import RoIHead
 from .rpn import RegionProposalNetwork
 
@@ -67,10 +68,19 @@ class DetectorConfig(JsonConfig):
 class ColorDetector(nn.Module):
     """Base of the detectors: the config, the frozen colour encoder and the builders of the RPN and RoI head.
 
+    The memory layouts of the network's inputs are class attributes that a subclass (or an instance, to
+    compare) sets: ``channels_last_geometry`` and ``channels_last_color`` store the batch's geometry or
+    colour volumes with the channels innermost (:func:`~priors3d.nn.blocks.stack_channels_last`), the
+    faster layout for oneDNN's convolutions on the CPU; a channels-last colour volume is also the
+    back-projection's own order, so it saves that layer's transpose (``docs/3d-sis.md`` section 4).
+
     Args:
         config: a :class:`DetectorConfig` (both anchor sets non-empty).
         color_encoder: the trained 2D encoder, required when ``config.use_color`` (frozen here).
     """
+
+    channels_last_geometry = False
+    channels_last_color = False
 
     def __init__(self, config: DetectorConfig, color_encoder: nn.Module | None = None):
         super().__init__()
@@ -99,7 +109,17 @@ class ColorDetector(nn.Module):
         if self.color_encoder is None:
             return None
         return sample_color_volume(self.color_encoder, sample, self.config.color_channels, self.config.depth_tolerance,
-                                   cache=self.feature_cache)
+                                   cache=self.feature_cache, channels_last=self.channels_last_color)
+
+    def input_volumes(self, samples) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The network inputs of samples of one shape: geometry (B, 2, X, Y, Z) and the back-projected
+        colour (B, C, X, Y, Z) or None, each in the layout its class attribute names."""
+        def stack(volumes, channels_last: bool):
+            return stack_channels_last(volumes) if channels_last else torch.stack(volumes)
+
+        colors = [self.color_volume(s) for s in samples]
+        geometry = stack([s.geometry for s in samples], self.channels_last_geometry)
+        return geometry, None if colors[0] is None else stack(colors, self.channels_last_color)
 
     def _build_rpn(self, in_channels: Sequence[int], stride: int, head_norm: str | None = None) -> RegionProposalNetwork:
         """The 3D-RPN of the config on feature maps of ``in_channels`` (small anchors first) at ``stride``."""

@@ -81,22 +81,53 @@ def roi_pool_3d(
         raise ValueError(f"spatial_scale={spatial_scale!r} must be positive")
     if int(output_size) != output_size or output_size < 1:
         raise ValueError(f"output_size={output_size!r} must be a positive integer")
-    num_scans, channels, *dims = features.shape
+    num_scans, _, *dims = features.shape
     batch_list = batch_index.tolist()
     if any(not 0 <= b < num_scans for b in batch_list):
         raise ValueError(f"batch_index values must lie in [0, {num_scans}), got {sorted(set(batch_list))}")
-    out = features.new_zeros((boxes.shape[0], channels) + (int(output_size),) * 3)
+    crops = []
     for r, (box, b) in enumerate(zip(boxes.detach().cpu().tolist(), batch_list)):
         window = []
         for d in range(3):
             start = math.floor(box[d] * spatial_scale)
             end = max(math.ceil(box[d + 3] * spatial_scale), start + 1)
             window.append((min(max(start, 0), dims[d]), min(max(end, 0), dims[d])))
-        if any(hi <= lo for lo, hi in window):
-            continue
-        (x0, x1), (y0, y1), (z0, z1) = window
-        out[r] = F.adaptive_max_pool3d(features[b, :, x0:x1, y0:y1, z0:z1], int(output_size))
-    return out
+        if all(hi > lo for lo, hi in window):
+            crops.append((r, b, window))
+    return _RoIMaxPool.apply(features, crops, boxes.shape[0], int(output_size))
+
+
+class _RoIMaxPool(torch.autograd.Function):
+    """Max pooling of crops of a (B, C, x, y, z) map to (R, C, P, P, P) (rows of RoIs without a crop are 0),
+    with a backward that adds each bin's gradient at its argmax into one zero map, in order (deterministic;
+    autograd through each crop's slice would fill and add a whole map per RoI, most of a RevealNet step's
+    RoI cost).
+
+    crops: ``(row, scan, ((x0, x1), (y0, y1), (z0, z1)))`` per RoI that has cells.
+    """
+
+    @staticmethod
+    def forward(ctx, features, crops, rows: int, size: int):
+        B, C, X, Y, Z = features.shape
+        out = features.new_zeros((rows, C) + (size,) * 3)
+        cells = []  # per crop: the index of each output cell's maximum in the flattened (B, C, X, Y, Z) map
+        channel_offset = torch.arange(C, device=features.device).view(-1, 1, 1, 1) * (X * Y * Z)
+        for r, b, ((x0, x1), (y0, y1), (z0, z1)) in crops:
+            out[r], index = F.adaptive_max_pool3d(features[b, :, x0:x1, y0:y1, z0:z1], size, return_indices=True)
+            dy, dz = y1 - y0, z1 - z0
+            x, y, z = index // (dy * dz) + x0, index // dz % dy + y0, index % dz + z0
+            cells.append(b * C * X * Y * Z + channel_offset + (x * Y + y) * Z + z)
+        ctx.shape, ctx.rows = features.shape, [r for r, _, _ in crops]
+        ctx.save_for_backward(torch.stack(cells).flatten() if cells else torch.zeros(0, dtype=torch.long))
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        (cells,) = ctx.saved_tensors
+        grad_features = grad.new_zeros(ctx.shape.numel())
+        if ctx.rows:
+            grad_features.index_add_(0, cells, grad[ctx.rows].reshape(-1))
+        return grad_features.view(ctx.shape), None, None, None
 
 
 @dataclass

@@ -18,7 +18,7 @@ from torch import nn
 from ..geometry.boxes import BoxCoder, box_iou, clip_boxes, nms_3d
 from ..validation import check_int
 from .anchors import AnchorGenerator
-from .blocks import norm3d
+from .blocks import conv3d, norm3d
 from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, sample_labels
 
 __all__ = ["RPNHead", "Proposals", "RegionProposalNetwork"]
@@ -45,10 +45,10 @@ class RPNHead(nn.Module):
         for name, value in (("in_channels", in_channels), ("num_anchors", num_anchors), ("hidden_channels", hidden_channels)):
             check_int(name, value, 1)
         self.num_anchors = int(num_anchors)
-        self.conv = nn.Conv3d(in_channels, hidden_channels, 3, padding=1)
+        self.conv = conv3d(in_channels, hidden_channels, 3)
         self.norm = nn.Sequential(*norm3d(norm, hidden_channels))
-        self.cls = nn.Conv3d(hidden_channels, 2 * num_anchors, 1)
-        self.bbox = nn.Conv3d(hidden_channels, 6 * num_anchors, 1)
+        self.cls = conv3d(hidden_channels, 2 * num_anchors, 1)
+        self.bbox = conv3d(hidden_channels, 6 * num_anchors, 1)
         for layer in (self.cls, self.bbox):
             nn.init.normal_(layer.weight, std=0.01)
             nn.init.zeros_(layer.bias)
