@@ -209,7 +209,7 @@ def _train_jobs(jobs: list, data_dir: Path, models: Path, recipe: str, resume: b
         else:
             arguments = [model, "--variant", name, "--seed", str(seed)]
             log = models / f"{_checkpoint(model, models, name, seed).stem}_train.log"
-        started.append((f"{name}{_seed_label(seed or 0)}", [*arguments, *common], log))
+        started.append((f"{model} {name}{_seed_label(seed or 0)}", [*arguments, *common], log))
     _train_in_parallel(started, models, what)
 
 
@@ -220,20 +220,36 @@ def _checkpoint(model: str, models: Path, variant: str, seed: int) -> Path:
     return {"sis": sis, "revealnet": revealnet, "csc": csc}[model].checkpoint_path(models, variant, seed)
 
 
-#: The main job's RevealNet rows (Chapter 4) per seed, longest first so that the two workers finish together
-#: (step times relative to the full model's, one thread: no-proxy 1.0, no-color 0.78, no-compl 0.63); seed 0
-#: adds the decoupled baselines' networks, which are shorter (``train completion``).
-REVEALNET_ORDER = ("revealnet", "no-proxy", "no-color", "no-compl")
-
-#: The main job's pre-training runs (Chapter 5) per seed: PointContrast and CSC side by side.
+#: The main job's pre-training runs (Chapter 5) per seed: CSC and PointContrast.
 CSC_VARIANTS = ("csc", "pointcontrast")
+
+#: Minutes of each main-job training of one seed (model, variant or network), one torch thread, two
+#: trainings side by side on the 2-core machine (docs/main-job.md "Measured times"; measured before the
+#: channels-last 3D-SIS and the RoI pooling backward, which shorten them by 0.8-0.9x: only the order
+#: matters here). The trainings of a seed
+#: run in one pool, longest first, so that the two workers end together: a model's short run fills the time
+#: another model's long run leaves, where one pool per model left a core idle at the end of each (3D-SIS's
+#: four variants cannot be split into two equal halves). The decoupled baselines' networks train for seed 0.
+TRAINING_MINUTES = {("revealnet", "revealnet"): 26.4, ("revealnet", "no-proxy"): 21.1,
+                    ("sis", "geo+5views"): 20.7, ("sis", "geo+3views"): 20.3, ("sis", "geo+1view"): 19.3,
+                    ("revealnet", "no-color"): 16.4, ("revealnet", "no-compl"): 13.6, ("sis", "geo"): 12.9,
+                    ("csc", "csc"): 9.1, ("csc", "pointcontrast"): 7.5, ("completion", "scene"): 3.1,
+                    ("completion", "shape"): 0.7}
+
+
+def _training_jobs(seed: int) -> list[tuple]:
+    """The main job's trainings of ``seed``, longest first: (model, variant or network, seed or None)."""
+    longest_first = sorted(TRAINING_MINUTES, key=lambda job: -TRAINING_MINUTES[job])
+    return [(model, name, None if model == "completion" else seed) for model, name in longest_first
+            if model != "completion" or seed == 0]
 
 
 def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
     """Train the 2D encoder; train every 3D-SIS variant (Chapter 3's tables), every RevealNet variant with the
     baselines' networks (Chapter 4's) and PointContrast and CSC (Chapter 5's) with seeds 0 .. ``seeds`` - 1,
-    one training step per model and seed (so that asking for more seeds later keeps the runs already done),
-    and evaluate each model over all its seeds (mean and spread per row when ``seeds`` > 1)."""
+    one training step per seed that runs all its trainings in one pool (so that asking for more seeds later
+    keeps the runs already done), and evaluate each model over all its seeds (mean and spread per row when
+    ``seeds`` > 1)."""
     from .train.completion import checkpoint_path as completion_checkpoint
     from .train.completion import NETWORKS
     from .train.csc import RECIPES as CSC_RECIPES
@@ -253,12 +269,13 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: in
         kwargs = {} if enet_steps is None else {"steps": enet_steps, "batch_size": 4}
         train_enet(data_dir, models, resume=resume, overwrite=not resume, progress=False, **kwargs)
 
-    def training(model: str, label: str, jobs: list) -> Step:
+    def training(seed: int) -> Step:
+        jobs, label = _training_jobs(seed), _seed_label(seed)
         outputs = [completion_checkpoint(models, n) if m == "completion" else _checkpoint(m, models, n, k)
                    for m, n, k in jobs]
-        return Step(f"train {model}{label}", [{"recipe": recipe, "jobs": [list(j) for j in jobs],
-                                               "parallel": PARALLEL_TRAININGS}], outputs,
-                    lambda resume: _train_jobs(jobs, data_dir, models, recipe, resume, f"{model}{label}"))
+        return Step(f"train models{label}", [{"recipe": recipe, "jobs": [list(j) for j in jobs],
+                                              "parallel": PARALLEL_TRAININGS}], outputs,
+                    lambda resume: _train_jobs(jobs, data_dir, models, recipe, resume, f"models{label}"))
 
     def eval_sis_step(resume: bool):
         from .train.sis import evaluate_variants
@@ -277,18 +294,16 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: in
         evaluate_pretraining(data_dir, models, csc_out, variants=CSC_VARIANTS, seeds=tuple(seed_list),
                              min_overlap=CSC_RECIPES[recipe].min_overlap, progress=False)
 
-    assert set(REVEALNET_ORDER) == set(REVEALNET_VARIANTS)
+    trained = {(m, n) for m, n in TRAINING_MINUTES}
+    assert trained == ({("sis", v) for v in VARIANTS} | {("revealnet", v) for v in REVEALNET_VARIANTS}
+                       | {("csc", v) for v in CSC_VARIANTS} | {("completion", n) for n in NETWORKS})
     steps = [Step("train enet", [{"recipe": recipe, "steps": enet_steps}], [models / "enet.pt"], train_enet_step)]
-    # 3D-SIS variants cheapest first (more views cost more), started in reverse so the longest do not end last
-    steps += [training("sis", _seed_label(k), [("sis", v, k) for v in reversed(tuple(VARIANTS))]) for k in seed_list]
+    steps += [training(k) for k in seed_list]
     steps.append(Step("eval sis", [{"recipe": recipe, "seeds": seeds}],
                       [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"], eval_sis_step))
-    steps += [training("revealnet", _seed_label(k), [("revealnet", v, k) for v in REVEALNET_ORDER]
-                       + ([("completion", n, None) for n in NETWORKS] if k == 0 else [])) for k in seed_list]
     steps.append(Step("eval revealnet", [{"recipe": recipe, "seeds": seeds}],
                       [revealnet_out / name for name in ("revealnet_metrics.json", "revealnet_claims.json",
                                                          "revealnet_tables.md")], eval_revealnet_step))
-    steps += [training("csc", _seed_label(k), [("csc", v, k) for v in CSC_VARIANTS]) for k in seed_list]
     steps.append(Step("eval csc", [{"recipe": recipe, "seeds": seeds}],
                       [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_csc_step))
     return steps
@@ -414,7 +429,19 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "csc_tables": _read_text(out / "csc" / "csc_tables.md"),
         "bench_sparse": read_json(out / "bench_sparse.json", default=None),
         "bench_sis_step": read_json(out / "bench_sis_step.json", default=None),
+        "trainings": _training_seconds(out / "models"),
     }
+
+
+def _training_seconds(models: Path) -> dict:
+    """Seconds of each finished training in ``models`` (its ``<checkpoint>_train.json``), by checkpoint
+    name: the share of each model in a training step, whose time in ``steps.json`` is the whole pool's."""
+    seconds = {}
+    for path in sorted(models.glob("*_train.json")):
+        summary = read_json(path, default=None) or {}
+        if "train_seconds" in summary:
+            seconds[path.name.removesuffix("_train.json")] = summary["train_seconds"]
+    return seconds
 
 
 def _read_text(path: Path) -> str | None:
@@ -467,6 +494,12 @@ def render_report(metrics: dict) -> str:
     steps = sorted(((name, s) for name, s in metrics["steps"].items() if "finished" in s),
                    key=lambda item: item[1]["finished"])
     lines += [f"| {name} | {s['seconds']} | {s['finished']} |" for name, s in steps]
+    trainings = metrics.get("trainings")
+    if trainings:
+        lines += ["", "## Trainings", "",
+                  "Each run of the training steps (two at a time, one torch thread each), seconds of training:", "",
+                  "| checkpoint | seconds |", "| --- | ---: |"]
+        lines += [f"| {name} | {seconds:.0f} |" for name, seconds in sorted(trainings.items(), key=lambda t: -t[1])]
     data = metrics.get("dataset")
     if data and data.get("scans"):
         run = data.get("run") or {}
@@ -559,7 +592,9 @@ def render_report(metrics: dict) -> str:
                   f"{m['backward_update']:.3f} | {m['step']:.3f} |" for mode, m in sorted(st["modes"].items())]
         lines += ["", f"Colour / geo per step: {st['ratios']['colour_computed_over_geo']:.2f} with the 2D features "
                       f"computed, {st['ratios']['colour_cached_over_geo']:.2f} cached; a whole scan's colour volume "
-                      f"{st['whole_scan_computed_over_cached']:.2f}x faster cached."]
+                      f"{st['whole_scan_computed_over_cached']:.2f}x faster cached. Default layout / channels-last "
+                      f"per step: geo {st['ratios']['geo_default_over_channels_last']:.2f}, colour "
+                      f"{st['ratios']['colour_default_over_channels_last']:.2f}."]
     bp = metrics.get("bench_backprojection")
     if bp:
         s = bp["settings"]

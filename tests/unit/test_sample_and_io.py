@@ -184,6 +184,16 @@ def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
                "steps": {}, "notebooks": {}, "dataset": rep._dataset_metrics([step])}
     report = rep.render_report(metrics)
     assert "## Synthetic dataset" in report and "| chair | 2 | 0 | 0 | 2 |" in report and "50.0 %" in report
+    assert "## Trainings" not in report
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "sis_geo_train.json").write_text(json.dumps({"train_seconds": 700.4, "log": []}))
+    (models / "revealnet_revealnet_train.json").write_text(json.dumps({"train_seconds": 1580.0}))
+    (models / "enet_metrics.json").write_text(json.dumps({"seconds": {"train": 5}}))
+    metrics["trainings"] = rep._training_seconds(models)
+    assert metrics["trainings"] == {"sis_geo": 700.4, "revealnet_revealnet": 1580.0}
+    report = rep.render_report(metrics)
+    assert "| revealnet_revealnet | 1580 |\n| sis_geo | 700 |" in report
 
 
 def test_tables_list_forward_times_by_scan_size():
@@ -212,48 +222,51 @@ def test_lesson_data_dir_falls_back_to_the_sample_with_a_note(tmp_path, monkeypa
     assert datasets_mod.lesson_data_dir("~/elsewhere", quick=True).name == "elsewhere"
 
 
-def test_the_main_job_trains_and_evaluates_both_detectors_and_the_baselines(tmp_path, monkeypatch):
+def test_the_main_job_trains_every_model_of_a_seed_in_one_pool_longest_first(tmp_path, monkeypatch):
     from priors3d.train.completion import NETWORKS
     from priors3d.train.revealnet import VARIANTS
 
     steps = rep._model_steps(tmp_path, True, tmp_path / "data")
-    assert [s.name for s in steps] == ["train enet", "train sis", "eval sis", "train revealnet", "eval revealnet",
-                                       "train csc", "eval csc"]
+    assert [s.name for s in steps] == ["train enet", "train models", "eval sis", "eval revealnet", "eval csc"]
     outputs = {s.name: {p.name for p in s.outputs} for s in steps}
-    assert outputs["train csc"] == {"csc_csc.pt", "csc_pointcontrast.pt"}
-    assert outputs["train revealnet"] == ({f"revealnet_{v}.pt" for v in VARIANTS}
-                                          | {"scene_completion.pt", "shape_completion.pt"})
+    assert outputs["train models"] == ({"csc_csc.pt", "csc_pointcontrast.pt"}
+                                       | {f"revealnet_{v}.pt" for v in VARIANTS}
+                                       | {"scene_completion.pt", "shape_completion.pt"}
+                                       | {f"sis_{v}.pt" for v in ("geo", "geo+1view", "geo+3views", "geo+5views")})
     started = []  # the trainings the step starts, in order, with their arguments
     monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what: started.extend(jobs))
-    steps[3].run(False)
-    assert [name for name, _, _ in started][:2] == ["revealnet", "no-proxy"]
-    first = dict((name, args) for name, args, _ in started)["revealnet"]
+    steps[1].run(False)
+    names = [name for name, _, _ in started]
+    minutes = [rep.TRAINING_MINUTES[tuple(name.split()[:2])] for name in names]
+    assert minutes == sorted(minutes, reverse=True) and names[0] == "revealnet revealnet"
+    first = dict((name, args) for name, args, _ in started)["revealnet revealnet"]
     assert first[:5] == ["revealnet", "--variant", "revealnet", "--seed", "0"] and "--force" in first
     assert [args[:3] for _, args, _ in started][-2:] == [["completion", "--network", n] for n in NETWORKS]
-    assert len(started) == len(VARIANTS) + len(NETWORKS)
+    assert len(started) == len(rep.TRAINING_MINUTES) == len(VARIANTS) + len(NETWORKS) + 4 + 2
     assert outputs["eval revealnet"] == {"revealnet_metrics.json", "revealnet_claims.json", "revealnet_tables.md"}
     assert rep._result_parameters(tmp_path, tmp_path / "data")["REVEALNET_RESULTS_DIR"].endswith("revealnet")
 
 
-def test_the_main_job_with_two_seeds_adds_one_training_step_per_model_and_keeps_the_first(tmp_path, monkeypatch):
+def test_the_main_job_with_two_seeds_adds_one_training_step_and_keeps_the_first(tmp_path, monkeypatch):
     from priors3d.train.revealnet import VARIANTS
 
     one = {s.name: s for s in rep._model_steps(tmp_path, True, tmp_path / "data")}
     two = {s.name: s for s in rep._model_steps(tmp_path, True, tmp_path / "data", seeds=2)}
-    assert set(two) - set(one) == {"train sis seed 1", "train revealnet seed 1", "train csc seed 1"}
-    library = "same source"
-    for name in ("train sis", "train revealnet", "train csc"):  # asking for a second seed redoes no first-seed run
-        assert rep._fingerprint(one[name], library) == rep._fingerprint(two[name], library)
+    assert set(two) - set(one) == {"train models seed 1"}
+    library = "same source"  # asking for a second seed redoes no first-seed run
+    assert rep._fingerprint(one["train models"], library) == rep._fingerprint(two["train models"], library)
     for name in ("eval sis", "eval revealnet", "eval csc"):  # while the tables are made again over both
         assert rep._fingerprint(one[name], library) != rep._fingerprint(two[name], library)
-    assert {p.name for p in two["train sis seed 1"].outputs} == {f"sis_{v}_seed1.pt" for v in
-                                                                 ("geo", "geo+1view", "geo+3views", "geo+5views")}
+    assert {p.name for p in two["train models seed 1"].outputs} == (
+        {f"sis_{v}_seed1.pt" for v in ("geo", "geo+1view", "geo+3views", "geo+5views")}
+        | {f"revealnet_{v}_seed1.pt" for v in VARIANTS} | {"csc_csc_seed1.pt", "csc_pointcontrast_seed1.pt"})
     started = []
     monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what: started.extend(jobs))
-    two["train revealnet seed 1"].run(True)
-    assert [name for name, _, _ in started] == [f"{v} seed 1" for v in rep.REVEALNET_ORDER]
+    two["train models seed 1"].run(True)
+    assert all(name.endswith(" seed 1") for name, _, _ in started) and len(started) == len(rep.TRAINING_MINUTES) - 2
     assert all(args[3:5] == ["--seed", "1"] and "--resume" in args for _, args, _ in started)
-    assert {log.name for _, _, log in started} == {f"revealnet_{v}_seed1_train.log" for v in VARIANTS}
+    assert {log.name for _, _, log in started if "revealnet" in log.name} == {
+        f"revealnet_{v}_seed1_train.log" for v in VARIANTS}
     with pytest.raises(ValueError, match="seeds=0"):
         rep._model_steps(tmp_path, True, tmp_path / "data", seeds=0)
 
@@ -263,9 +276,10 @@ def test_the_main_job_pre_trains_through_the_command_line_and_scores_the_feature
 
     sample = Path(__file__).resolve().parents[2] / "data_small" / "scans"
     steps = {s.name: s for s in rep._model_steps(tmp_path, True, sample)}
-    train, score = steps["train csc"], steps["eval csc"]
-    train.run(False)  # two `python -m priors3d train csc` processes
-    assert all(p.exists() for p in train.outputs)
+    # two `python -m priors3d train csc` processes, as the training step starts them
+    rep._train_jobs([("csc", v, 0) for v in rep.CSC_VARIANTS], sample, tmp_path / "models", "quick", False, "csc")
+    score = steps["eval csc"]
+    assert all((tmp_path / "models" / f"csc_{v}.pt").exists() for v in rep.CSC_VARIANTS)
     for variant in ("csc", "pointcontrast"):
         log = (tmp_path / "models" / f"csc_{variant}_train.log").read_text()
         assert f"pre-training {variant}: 6 steps" in log
