@@ -43,7 +43,7 @@ def _colour_parts(model, chunk) -> tuple[float, float]:
             feats = encoder_features(model.color_encoder, sample.color, model.feature_cache)
             middle = time.perf_counter()
             backproject_features(feats, sample.depth, sample.poses, sample.intrinsics, sample.grid,
-                                 depth_tolerance=model.config.depth_tolerance)
+                                 depth_tolerance=model.config.depth_tolerance, channels_last=model.channels_last_color)
             features_s, projection_s = features_s + middle - start, projection_s + time.perf_counter() - middle
     return features_s, projection_s
 
