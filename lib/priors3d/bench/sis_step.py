@@ -76,8 +76,8 @@ def _time_steps(models: dict, samples, batch: int, steps: int) -> dict:
 
 
 def _default_layout(model):
-    """A copy of ``model`` (same weights) that runs in torch's default memory layout."""
-    twin = copy.deepcopy(model)
+    """A copy of ``model`` (same weights, the same feature cache) that runs in torch's default memory layout."""
+    twin = copy.deepcopy(model).use_feature_cache(model.feature_cache)
     twin.channels_last_geometry = twin.channels_last_color = False
     return twin
 

@@ -54,10 +54,13 @@ class Conv3d(nn.Conv3d):
     is the (voxels, channels) matrix of that product.
     """
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.pointwise = (self.kernel_size == (1, 1, 1) and self.stride == (1, 1, 1) and self.groups == 1
+                          and self.padding == (0, 0, 0) and self.dilation == (1, 1, 1))
+
     def forward(self, x):
-        pointwise = (self.kernel_size == (1, 1, 1) and self.stride == (1, 1, 1) and self.groups == 1
-                     and self.padding == (0, 0, 0) and self.dilation == (1, 1, 1))
-        if pointwise and x.dim() == 5 and x.stride(1) == 1:
+        if self.pointwise and x.dim() == 5 and x.stride(1) == 1:
             y = F.linear(x.permute(0, 2, 3, 4, 1), self.weight.flatten(1), self.bias)
             return y.permute(0, 4, 1, 2, 3)
         return super().forward(x)
