@@ -163,7 +163,8 @@ def _reproduce(args) -> int:
     from .reproduce import reproduce
 
     try:
-        return reproduce(Path(args.out), quick=args.quick, force=args.force, data_dir=args.data_dir, seeds=args.seeds)
+        return reproduce(Path(args.out), quick=args.quick, force=args.force, data_dir=args.data_dir, seeds=args.seeds,
+                         jobs=args.jobs)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -572,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--seeds", type=int, default=1,
                      help="train every model with seeds 0 .. SEEDS-1 and report each row's mean and spread "
                           "(default 1; the runs of earlier seeds are kept)")
+    rep.add_argument("--jobs", type=int, default=None,
+                     help="notebooks executed at once, each with cores/JOBS torch threads (default: the cores, "
+                          "at most 2; 1 runs every step after the other)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")

@@ -60,7 +60,11 @@ class Step:
     name: str
     inputs: list
     outputs: list[Path]
-    run: Callable[[bool], None]
+    run: Callable[..., None]
+    #: True for a step that may run beside its concurrent neighbours in the list (it reads only the
+    #: outputs of earlier, non-concurrent steps); its ``run(resume, threads)`` then gets the torch threads
+    #: it may use.
+    concurrent: bool = False
 
 
 def _library_digest() -> str:
@@ -86,29 +90,38 @@ def _result_parameters(out: Path, data_dir: Path) -> dict:
 
 
 def _notebook_step(notebook: Path, out: Path, quick: bool, data_dir: Path | None = None) -> Step:
+    """Execute ``notebook`` with papermill in a process of its own (``results/notebooks/<name>.log`` holds
+    its output), with ``threads`` torch threads in its kernel: a concurrent step, run beside the others."""
     executed = out / "notebooks" / notebook.name
     metrics = out / "metrics" / f"{notebook.stem}.json"
     data_dir = Path(data_dir) if data_dir is not None else default_data_dir(quick)
     source = notebook.read_text()
     extra = {k: v for k, v in _result_parameters(out, data_dir).items() if k in source}
 
-    def run(resume: bool):
-        import papermill
+    def run(resume: bool, threads: int = 1):
+        import subprocess
+        import sys
 
         executed.parent.mkdir(parents=True, exist_ok=True)
         metrics.parent.mkdir(parents=True, exist_ok=True)
         metrics.unlink(missing_ok=True)
         partial = executed.with_name(f".partial.{executed.name}")
-        papermill.execute_notebook(
-            str(notebook), str(partial), kernel_name=KERNEL, cwd=str(notebook.parent), progress_bar=False,
-            execution_timeout=CELL_TIMEOUT_S,
-            parameters={"QUICK": quick, "METRICS_PATH": str(metrics.resolve()), **extra},
-        )
+        log = executed.with_suffix(".log")
+        parameters = {"QUICK": quick, "METRICS_PATH": str(metrics.resolve()), **extra}
+        command = [sys.executable, "-m", "papermill", str(notebook), str(partial), "-k", KERNEL,
+                   "--cwd", str(notebook.parent), "--no-progress-bar", "--execution-timeout", str(CELL_TIMEOUT_S),
+                   "-y", json.dumps(parameters)]
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+        with open(log, "w") as handle:
+            code = subprocess.run(command, env=env, stdout=handle, stderr=subprocess.STDOUT).returncode
+        if code != 0:
+            raise RuntimeError(f"notebook {notebook.name} failed (exit {code}); its output: {log}\n"
+                               + "".join(log.read_text().splitlines(keepends=True)[-20:]))
         os.replace(partial, executed)
         if not metrics.exists():
             write_json(metrics, {})
 
-    return Step(f"notebook {notebook.stem}", [notebook, {"quick": quick}], [executed, metrics], run)
+    return Step(f"notebook {notebook.stem}", [notebook, {"quick": quick}], [executed, metrics], run, concurrent=True)
 
 
 def _bench_step(out: Path, quick: bool) -> Step:
@@ -345,13 +358,32 @@ def _environment() -> dict:
     }
 
 
-def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None, seeds: int = 1) -> int:
+def _groups(steps: list[Step]) -> list[list[Step]]:
+    """The steps in order, each run of neighbouring concurrent steps as one group, every other step alone."""
+    groups = []
+    for step in steps:
+        if step.concurrent and groups and groups[-1][0].concurrent:
+            groups[-1].append(step)
+        else:
+            groups.append([step])
+    return groups
+
+
+def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None, seeds: int = 1,
+              jobs: int | None = None) -> int:
     """Run the pipeline into ``out``; returns 0 when every step succeeded, 1 otherwise.
 
     ``data_dir``: where the make-data step writes the dataset (None: :func:`default_data_dir`). ``seeds``: train
-    every model with seeds 0 .. seeds - 1 (the tables then give each row's mean and spread)."""
+    every model with seeds 0 .. seeds - 1 (the tables then give each row's mean and spread). ``jobs``: how many
+    concurrent steps (the notebooks) run at once, each with ``cores // jobs`` torch threads (None: the
+    machine's cores, at most :data:`PARALLEL_TRAININGS`; 1 runs every step after the other)."""
+    from concurrent.futures import ThreadPoolExecutor
+    from threading import Lock
+
     from tqdm.auto import tqdm
 
+    cores = os.cpu_count() or 1
+    jobs = min(cores, PARALLEL_TRAININGS) if jobs is None else check_int("jobs", jobs, 1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "steps.json"
@@ -359,34 +391,55 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
     library = _library_digest()
     failures = []
     steps = _steps(out, quick, data_dir, seeds)
-    bar = tqdm(steps, desc="reproduce", unit="step")
-    for step in bar:
-        bar.set_postfix_str(step.name)
+    bar = tqdm(total=len(steps), desc="reproduce", unit="step")
+    lock = Lock()  # guards state, failures and the bar across the steps of a concurrent group
+
+    def record(step: Step, entry: dict, message: str):
+        with lock:
+            state[step.name] = entry
+            write_json(state_path, state)
+            if message:
+                bar.write(message)
+
+    def attempt(step: Step, threads: int | None):
         fingerprint = _fingerprint(step, library)
         done = state.get(step.name, {})
         if not force and done.get("fingerprint") == fingerprint and all(p.exists() for p in step.outputs):
-            bar.write(f"skip  {step.name} (done, inputs unchanged)")
-            continue
+            with lock:
+                bar.write(f"skip  {step.name} (done, inputs unchanged)")
+                bar.update()
+            return
         resume = not force and done.get("started") == fingerprint and "fingerprint" not in done
-        state[step.name] = {"started": fingerprint}
-        write_json(state_path, state)
+        record(step, {"started": fingerprint}, f"start {step.name}" if threads else "")
         start = time.perf_counter()
         try:
-            step.run(resume)
+            step.run(resume) if threads is None else step.run(resume, threads=threads)
         except Exception:
-            failures.append(step.name)
-            bar.write(f"FAIL  {step.name}\n{traceback.format_exc(limit=3)}")
+            with lock:
+                failures.append(step.name)
+            record(step, {"started": fingerprint}, f"FAIL  {step.name}\n{traceback.format_exc(limit=3)}")
         else:
             seconds = time.perf_counter() - start
-            state[step.name] = {"fingerprint": fingerprint, "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-            bar.write(f"done  {step.name} in {seconds:.0f} s")
-        write_json(state_path, state)
+            record(step, {"fingerprint": fingerprint, "seconds": round(seconds, 1),
+                          "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, f"done  {step.name} in {seconds:.0f} s")
+        with lock:
+            bar.update()
+
+    for group in _groups(steps):
+        bar.set_postfix_str(group[0].name if len(group) == 1 else f"{len(group)} steps, {jobs} at a time")
+        if not group[0].concurrent:
+            attempt(group[0], None)
+            continue
+        workers = min(jobs, len(group))
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(lambda step: attempt(step, max(1, cores // workers)), group))
+    bar.close()
     metrics = _collect_metrics(out, state, quick, steps)
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "REPORT.md", render_report(metrics))
     print(f"wrote {out / 'metrics.json'} and {out / 'REPORT.md'}")
     if failures:
-        print(f"failed steps: {', '.join(failures)}")
+        print(f"failed steps: {', '.join(sorted(failures, key=[s.name for s in steps].index))}")
         return 1
     return 0
 

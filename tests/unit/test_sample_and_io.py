@@ -163,6 +163,70 @@ def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkey
     assert {name for name, s in steps.items() if "finished" in s} == {"a", "b"} and set(steps["boom"]) == {"started"}
 
 
+def test_reproduce_runs_neighbouring_concurrent_steps_together(tmp_path, monkeypatch):
+    import threading
+
+    events, threads_given = [], {}
+    barrier = threading.Barrier(2, timeout=5)  # broken (the step fails) unless two steps run at once
+
+    def fake_steps(out, quick, data_dir=None, seeds=1):
+        def make(name, concurrent, meet=False, fail=False):
+            def run(resume, threads=None):
+                threads_given[name] = threads
+                events.append(f"start {name}")
+                if meet:
+                    barrier.wait()
+                if fail:
+                    raise RuntimeError("cell error")
+                (out / f"{name}.txt").write_text(name)
+                events.append(f"end {name}")
+
+            return rep.Step(name, [], [out / f"{name}.txt"], run, concurrent=concurrent)
+
+        return [make("train", False), make("nb1", True, meet=True), make("nb2", True, meet=True),
+                make("nb3", True, fail=True), make("bench", False)]
+
+    monkeypatch.setattr(rep, "_steps", fake_steps)
+    monkeypatch.setattr(rep.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(rep, "_environment", lambda: {"platform": "test", "cpu_count": 2, "python": "3", "torch": "x", "torch_threads": 2, "device": "cpu"})
+    assert rep.reproduce(tmp_path) == 1  # nb3 failed; the rest finished
+    assert events[0] == "start train" and events[-2:] == ["start bench", "end bench"]
+    assert events.index("end train") < events.index("start nb1") and events.index("start nb2") < events.index("end nb1")
+    assert threads_given == {"train": None, "nb1": 1, "nb2": 1, "nb3": 1, "bench": None}  # two cores, two at a time
+    steps = read_json(tmp_path / "steps.json")
+    assert {n for n, s in steps.items() if "finished" in s} == {"train", "nb1", "nb2", "bench"} and "nb3" in steps
+    events.clear()
+    barrier.reset()
+    assert rep.reproduce(tmp_path, force=True, jobs=1) == 1  # one at a time: nb1 and nb2 cannot meet
+    assert events[:3] == ["start train", "end train", "start nb1"] and "end nb1" not in events
+    assert threads_given["nb2"] == 2
+    with pytest.raises(ValueError, match="jobs=0"):
+        rep.reproduce(tmp_path, jobs=0)
+
+
+def test_a_notebook_step_runs_papermill_in_its_own_process_with_its_threads(tmp_path):
+    import nbformat
+
+    def notebook(name, body):
+        cells = [nbformat.v4.new_code_cell("QUICK = True\nMETRICS_PATH = None"), nbformat.v4.new_code_cell(body)]
+        cells[0].metadata["tags"] = ["parameters"]
+        path = tmp_path / name
+        nbformat.write(nbformat.v4.new_notebook(cells=cells, metadata={"language_info": {"name": "python"}}), path)
+        return path
+
+    good = notebook("01_good.ipynb", "import json, os\njson.dump({'good': {'threads': os.environ['OMP_NUM_THREADS'], "
+                                     "'quick': QUICK}}, open(METRICS_PATH, 'w'))")
+    step = rep._notebook_step(good, tmp_path / "out", quick=False, data_dir=tmp_path)
+    assert step.concurrent and step.name == "notebook 01_good"
+    step.run(False, threads=1)
+    assert read_json(tmp_path / "out" / "metrics" / "01_good.json") == {"good": {"threads": "1", "quick": False}}
+    assert (tmp_path / "out" / "notebooks" / "01_good.ipynb").exists()
+    bad = rep._notebook_step(notebook("02_bad.ipynb", "raise ValueError('a broken cell')"), tmp_path / "out", False, tmp_path)
+    with pytest.raises(RuntimeError, match="02_bad.ipynb failed") as failure:
+        bad.run(False, threads=1)
+    assert "a broken cell" in str(failure.value) and not (tmp_path / "out" / "notebooks" / "02_bad.ipynb").exists()
+
+
 def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
     monkeypatch.delenv("PRIORS3D_DATA_DIR", raising=False)
     assert datasets_mod.default_data_dir().parts[-3:] == ("priors3d", "datasets", "compact-seed0")
