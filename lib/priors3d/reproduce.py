@@ -237,17 +237,16 @@ def _checkpoint(model: str, models: Path, variant: str, seed: int) -> Path:
 CSC_VARIANTS = ("csc", "pointcontrast")
 
 #: Minutes of each main-job training of one seed (model, variant or network), one torch thread, two
-#: trainings side by side on the 2-core machine (docs/main-job.md "Measured times"; measured before the
-#: channels-last 3D-SIS and the RoI pooling backward, which shorten them by 0.8-0.9x: only the order
-#: matters here). The trainings of a seed
-#: run in one pool, longest first, so that the two workers end together: a model's short run fills the time
-#: another model's long run leaves, where one pool per model left a core idle at the end of each (3D-SIS's
-#: four variants cannot be split into two equal halves). The decoupled baselines' networks train for seed 0.
-TRAINING_MINUTES = {("revealnet", "revealnet"): 26.4, ("revealnet", "no-proxy"): 21.1,
-                    ("sis", "geo+5views"): 20.7, ("sis", "geo+3views"): 20.3, ("sis", "geo+1view"): 19.3,
-                    ("revealnet", "no-color"): 16.4, ("revealnet", "no-compl"): 13.6, ("sis", "geo"): 12.9,
-                    ("csc", "csc"): 9.1, ("csc", "pointcontrast"): 7.5, ("completion", "scene"): 3.1,
-                    ("completion", "shape"): 0.7}
+#: trainings side by side on the 2-core machine: the whole run of a fresh clone of d26c182 (docs/main-job.md
+#: "Measured times"; only the order matters here). The trainings of a seed run in one pool, longest first, so
+#: that the two workers end together: a model's short run fills the time another model's long run leaves,
+#: where one pool per model left a core idle at the end of each (3D-SIS's four variants cannot be split into
+#: two equal halves). The decoupled baselines' networks train for seed 0.
+TRAINING_MINUTES = {("revealnet", "revealnet"): 17.0, ("revealnet", "no-proxy"): 17.0,
+                    ("sis", "geo+5views"): 16.4, ("sis", "geo+3views"): 16.3, ("sis", "geo+1view"): 16.0,
+                    ("revealnet", "no-color"): 13.8, ("sis", "geo"): 12.1, ("revealnet", "no-compl"): 10.5,
+                    ("csc", "csc"): 7.1, ("csc", "pointcontrast"): 5.8, ("completion", "scene"): 2.6,
+                    ("completion", "shape"): 0.6}
 
 
 def _training_jobs(seed: int) -> list[tuple]:
