@@ -11,7 +11,7 @@ from torch import nn
 from priors3d.data.datasets import (ChunkDataset, detection_sample, geometry_input, load_split, observed_boxes,
                                     split_paths)
 from priors3d.data.prepare import make_chunk
-from priors3d.eval.detection import predicted_instances, scan_instances
+from priors3d.eval.detection import MASK_THRESHOLDS, choose_mask_threshold, predicted_instances, scan_instances
 from priors3d.geometry.boxes import boxes_voxels_to_metres
 from priors3d.models.sis import SIS3D, STAGES, Detections, SISConfig, anchors_from_boxes
 from priors3d.nn.blocks import BatchNorm3d, stack_channels_last
@@ -318,6 +318,34 @@ def test_train_resume_after_interruption_equals_straight_run(tmp_path, monkeypat
     a = sis_train.load_sis(straight["checkpoint"])
     b = sis_train.load_sis(resumed["checkpoint"])
     assert torch.equal(params(a), params(b))
+    # the mask threshold chosen on the val scan after training travels with the checkpoint
+    assert straight["mask_threshold"] in MASK_THRESHOLDS and set(straight["mask_threshold_val_map50"]) == {"0.5", "0.4", "0.3"}
+    assert load_checkpoint(straight["checkpoint"])["extra"]["mask_threshold"] == straight["mask_threshold"]
+    assert a.config.mask_threshold == straight["mask_threshold"] and b.config.mask_threshold == resumed["mask_threshold"]
+
+
+def test_the_mask_threshold_is_the_one_with_the_best_validation_masks():
+    from types import SimpleNamespace
+
+    class ConfidentBelow:  # perfect masks, but only at thresholds <= 0.3 (an under-confident mask head)
+        config = SimpleNamespace(mask_threshold=0.5)
+
+        def predict(self, sample, with_masks=True):
+            ids = torch.arange(1, len(sample.boxes) + 1)
+            masks = sample.instance[None] == ids[:, None, None, None]
+            if self.config.mask_threshold > 0.3:
+                masks = torch.zeros_like(masks)
+            return Detections(sample.boxes, sample.labels, torch.ones(len(ids)), masks)
+
+    model, scans = ConfidentBelow(), load_split(SAMPLE, "val")
+    threshold, scores = choose_mask_threshold(model, scans)
+    assert threshold == 0.3 and model.config.mask_threshold == 0.3
+    assert scores == {"0.5": 0.0, "0.4": 0.0, "0.3": 100.0}
+    assert choose_mask_threshold(model, scans, thresholds=(0.2, 0.3))[0] == 0.2  # a tie keeps the first
+    with pytest.raises(ValueError, match="scans is empty"):
+        choose_mask_threshold(model, [])
+    with pytest.raises(ValueError, match="thresholds"):
+        choose_mask_threshold(model, scans, thresholds=(0.5, 1.0))
 
 
 def test_recipe_divides_the_learning_rate_by_ten_for_its_last_steps(tmp_path):

@@ -25,6 +25,7 @@ from ..data.scan import Scan
 from .instances import Instances, evaluate_instances, mask_iou
 
 __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances", "evaluate_detector",
+           "MASK_THRESHOLDS", "choose_mask_threshold",
            "evaluate_completion", "COMPLETENESS_BINS", "ap_by_completeness", "variant_table", "forward_time_table",
            "run_name", "row_of", "seed_summary", "seed_summary_table"]
 
@@ -116,6 +117,32 @@ def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxe
     mask = evaluate_instances(preds, gts, _CLASS_IDS, kind="mask", void=voids) if with_masks else None
     return {"box": box, "mask": mask, "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])),
             "scans": timings, "instances": [(s.name, p, g) for s, p, g in zip(scans, preds, gts)]}
+
+
+#: The mask thresholds :func:`choose_mask_threshold` tries, the model's default (0.5) first.
+MASK_THRESHOLDS = (0.5, 0.4, 0.3)
+
+
+def choose_mask_threshold(model, scans: list[Scan], thresholds=MASK_THRESHOLDS) -> tuple[float, dict]:
+    """The mask threshold of ``thresholds`` with the best mask mAP@0.5 of ``model`` on ``scans`` (the
+    validation scans; a tie keeps the earlier threshold), and each threshold's mAP@0.5 (%), ``{str(t): mAP}``.
+
+    ``model.config.mask_threshold`` is set to each in turn and left at the chosen one. A model whose object
+    probabilities hover around 0.5 (3D-SIS's geometry-only mask head, ``docs/3d-sis.md`` section 7) otherwise
+    cuts away whole classes."""
+    if not scans:
+        raise ValueError("scans is empty: choosing a mask threshold needs at least one scan")
+    if not thresholds or any(not 0.0 < float(t) < 1.0 for t in thresholds):
+        raise ValueError(f"thresholds={thresholds!r} must be a non-empty sequence of numbers in (0, 1)")
+    scores = {}
+    for threshold in thresholds:
+        model.config.mask_threshold = float(threshold)
+        mask = evaluate_detector(model, scans, progress=False)["mask"]
+        value = float(mask.mean[list(mask.thresholds).index(0.5)])
+        scores[str(float(threshold))] = round(100.0 * value, 2) if np.isfinite(value) else None
+    best = max(thresholds, key=lambda t: -1.0 if scores[str(float(t))] is None else scores[str(float(t))])
+    model.config.mask_threshold = float(best)
+    return float(best), scores
 
 
 def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc: str = "evaluate") -> dict:

@@ -40,7 +40,7 @@ import torch
 from ..io import atomic_write_bytes
 from ..validation import check_int
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_SCHEMA_VERSION", "CheckpointError", "save_checkpoint",
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_SCHEMA_VERSION", "CheckpointError", "save_checkpoint", "add_to_checkpoint",
            "load_checkpoint", "config_differences", "seeded_path"]
 
 CHECKPOINT_FORMAT = "priors3d.checkpoint"
@@ -135,6 +135,17 @@ def save_checkpoint(path, *, model: torch.nn.Module, step: int, config: dict, ki
         "optimizer": None if optimizer is None else optimizer.state_dict(),
         "rng": _rng_state(), "extra": {} if extra is None else extra,
     }
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def add_to_checkpoint(path, *, kind: str, **extra) -> Path:
+    """Add ``extra`` items (JSON types or tensors) to the ``extra`` of the ``kind`` checkpoint at ``path``, written
+    atomically; e.g. what was measured on the trained model after its last step."""
+    path = Path(path)
+    state = load_checkpoint(path, kind=kind)
+    state["extra"] = {**state.get("extra", {}), **extra}
     buffer = io.BytesIO()
     torch.save(state, buffer)
     return atomic_write_bytes(path, buffer.getvalue())

@@ -25,13 +25,14 @@ import numpy as np
 from ..data.datasets import ChunkDataset, load_split, observed_boxes
 from ..data.scan import Scan
 from ..eval.benchmark_files import ground_truth_ids, write_ground_truth, write_predictions
-from ..eval.detection import (evaluate_detector, forward_time_table, run_name, seed_summary, seed_summary_table,
-                              variant_table)
+from ..eval.detection import (choose_mask_threshold, evaluate_detector, forward_time_table, run_name, seed_summary,
+                              seed_summary_table, variant_table)
 from ..io import atomic_write_text, write_json
 from ..models.sis import STAGES, SIS3D, SISConfig, anchors_from_boxes
 from ..validation import check_seeds
-from .checkpoint import load_checkpoint, seeded_path
+from .checkpoint import add_to_checkpoint, load_checkpoint, seeded_path
 from .detector import Recipe, build_detector, new_detector, train_on_chunks
+from .distributed import ranks
 from .loop import check_checkpoint_free, write_training_summary
 
 __all__ = ["VARIANTS", "RECIPES", "SISRecipe", "CHECKPOINT_KIND", "build_model", "training_box_sizes", "train_sis",
@@ -102,6 +103,12 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     and ``stage_seconds``, the seconds of each stage's forward and backward passes and updates over the
     whole run, resumed parts included (each log row holds its step's ``seconds``; reading the chunks and
     writing checkpoints are left out).
+
+    After the last step the mask threshold with the best validation mask mAP@0.5 among
+    :data:`~priors3d.eval.detection.MASK_THRESHOLDS` is chosen (:func:`~priors3d.eval.detection.choose_mask_threshold`
+    on the val split, limited like the train split) and kept in the checkpoint's ``extra``, which
+    :func:`load_sis` applies; the summary gives ``mask_threshold`` and ``mask_threshold_val_map50`` (None
+    without val scans, keeping the configuration's 0.5).
     """
     use_color, num_views = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
@@ -121,14 +128,22 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     run = train_on_chunks(model, dataset, recipe, stages=recipe.stages(), seed=seed,
                           device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
                           overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
+    calibration = {"mask_threshold": config.mask_threshold, "mask_threshold_val_map50": None}
+    val = load_split(data_dir, "val", limit=limit_scans)
+    if val and ranks().is_main:  # the mask threshold is chosen on the validation scans, kept with the model
+        threshold, scores = choose_mask_threshold(model, val)
+        calibration = {"mask_threshold": threshold, "mask_threshold_val_map50": scores}
+        add_to_checkpoint(path, kind=CHECKPOINT_KIND, **calibration)
     return write_training_summary(run, path.with_name(f"{path.stem}_train.json"), variant=variant, seed=seed,
-                                  steps=int(sum(recipe.steps)), checkpoint=str(path))
+                                  steps=int(sum(recipe.steps)), checkpoint=str(path), **calibration)
 
 
 def load_sis(path, enet_path=None, device="cpu") -> SIS3D:
-    """Load a trained :class:`SIS3D` from ``train_sis``'s checkpoint (eval mode)."""
+    """Load a trained :class:`SIS3D` from ``train_sis``'s checkpoint (eval mode), with the mask threshold chosen
+    on the validation scans after training (the configuration's 0.5 for a checkpoint without one)."""
     state = load_checkpoint(path, map_location=device, kind=CHECKPOINT_KIND)
     config = SISConfig.from_dict(state["config"]["model"])
+    config.mask_threshold = float(state["extra"].get("mask_threshold", config.mask_threshold))
     model = build_model(config, enet_path, device)
     model.load_state_dict(state["model"])
     return model.eval()
