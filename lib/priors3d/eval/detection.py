@@ -134,15 +134,15 @@ def choose_mask_threshold(model, scans: list[Scan], thresholds=MASK_THRESHOLDS) 
         raise ValueError("scans is empty: choosing a mask threshold needs at least one scan")
     if not thresholds or any(not 0.0 < float(t) < 1.0 for t in thresholds):
         raise ValueError(f"thresholds={thresholds!r} must be a non-empty sequence of numbers in (0, 1)")
-    scores = {}
-    for threshold in thresholds:
-        model.config.mask_threshold = float(threshold)
+    scores = {}  # threshold -> mask mAP@0.5 in %, None where no class has ground truth
+    for threshold in map(float, thresholds):
+        model.config.mask_threshold = threshold
         mask = evaluate_detector(model, scans, progress=False)["mask"]
         value = float(mask.mean[list(mask.thresholds).index(0.5)])
-        scores[str(float(threshold))] = round(100.0 * value, 2) if np.isfinite(value) else None
-    best = max(thresholds, key=lambda t: -1.0 if scores[str(float(t))] is None else scores[str(float(t))])
-    model.config.mask_threshold = float(best)
-    return float(best), scores
+        scores[threshold] = round(100.0 * value, 2) if np.isfinite(value) else None
+    best = max(scores, key=lambda t: -1.0 if scores[t] is None else scores[t])
+    model.config.mask_threshold = best
+    return best, {str(t): v for t, v in scores.items()}
 
 
 def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc: str = "evaluate") -> dict:

@@ -135,6 +135,11 @@ def save_checkpoint(path, *, model: torch.nn.Module, step: int, config: dict, ki
         "optimizer": None if optimizer is None else optimizer.state_dict(),
         "rng": _rng_state(), "extra": {} if extra is None else extra,
     }
+    return _write_state(path, state)
+
+
+def _write_state(path, state: dict) -> Path:
+    """``torch.save`` of a checkpoint dict to ``path``, atomically."""
     buffer = io.BytesIO()
     torch.save(state, buffer)
     return atomic_write_bytes(path, buffer.getvalue())
@@ -146,9 +151,7 @@ def add_to_checkpoint(path, *, kind: str, **extra) -> Path:
     path = Path(path)
     state = load_checkpoint(path, kind=kind)
     state["extra"] = {**state.get("extra", {}), **extra}
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    return atomic_write_bytes(path, buffer.getvalue())
+    return _write_state(path, state)
 
 
 def _restore(path: Path, what: str, target, state) -> None:

@@ -129,8 +129,8 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
                           device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
                           overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
     calibration = {"mask_threshold": config.mask_threshold, "mask_threshold_val_map50": None}
-    val = load_split(data_dir, "val", limit=limit_scans)
-    if val and ranks().is_main:  # the mask threshold is chosen on the validation scans, kept with the model
+    val = load_split(data_dir, "val", limit=limit_scans) if ranks().is_main else []
+    if val:  # the mask threshold is chosen on the validation scans (by rank 0), kept with the model
         threshold, scores = choose_mask_threshold(model, val)
         calibration = {"mask_threshold": threshold, "mask_threshold_val_map50": scores}
         add_to_checkpoint(path, kind=CHECKPOINT_KIND, **calibration)
