@@ -487,12 +487,14 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
 
 def _training_seconds(models: Path) -> dict:
     """Seconds of each finished training in ``models`` (its ``<checkpoint>_train.json``), by checkpoint
-    name: the share of each model in a training step, whose time in ``steps.json`` is the whole pool's."""
+    name: the share of each model in a training step, whose time in ``steps.json`` is the whole pool's.
+    A 3D-SIS run's seconds include its mask-threshold choice on the validation scans."""
     seconds = {}
     for path in sorted(models.glob("*_train.json")):
         summary = read_json(path, default=None) or {}
         if "train_seconds" in summary:
-            seconds[path.name.removesuffix("_train.json")] = summary["train_seconds"]
+            total = summary["train_seconds"] + summary.get("mask_threshold_seconds", 0.0)
+            seconds[path.name.removesuffix("_train.json")] = round(total, 1)
     return seconds
 
 
@@ -549,7 +551,8 @@ def render_report(metrics: dict) -> str:
     trainings = metrics.get("trainings")
     if trainings:
         lines += ["", "## Trainings", "",
-                  "Each run of the training steps (two at a time, one torch thread each), seconds of training:", "",
+                  "Each run of the training steps (two at a time, one torch thread each), seconds of training "
+                  "(3D-SIS: with the choice of its mask threshold on the validation scans):", "",
                   "| checkpoint | seconds |", "| --- | ---: |"]
         lines += [f"| {name} | {seconds:.0f} |" for name, seconds in sorted(trainings.items(), key=lambda t: -t[1])]
     data = metrics.get("dataset")

@@ -96,6 +96,43 @@ def test_convolutions_have_the_values_of_a_padded_convolution_in_either_layout(k
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("shape", [(1, 16, 30, 30, 20), (1, 4, 24, 20, 20)])  # X grown / a zero second sample
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_a_small_single_sample_is_convolved_by_onednn_with_the_same_values(shape, channels_last):
+    """torch would convolve these in its slow native loop (NATIVE_SLAB); zero-extended, oneDNN does."""
+    torch.manual_seed(0)
+    conv = conv3d(shape[1], 8, 3)
+    reference = nn.Conv3d(shape[1], 8, 3, padding=1).double()
+    reference.load_state_dict(conv.state_dict())
+    x64 = torch.randn(shape, dtype=torch.float64)
+    x = x64.float()
+    x = (stack_channels_last(list(x)) if channels_last else x).requires_grad_()
+    assert conv._native_dispatch(x)
+    with torch.autograd.profiler.profile() as prof:
+        out = conv(x)
+    assert not any("slow_conv3d" in e.name for e in prof.function_events)
+    assert "mkldnn_convolution" in {e.name.removeprefix("aten::") for e in prof.function_events}
+    assert out.shape == (1, 8) + shape[2:] and out.is_contiguous(memory_format=torch.channels_last_3d) == channels_last
+    x64.requires_grad_()
+    expected = reference(x64)
+    torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(expected)
+    got = torch.autograd.grad(out, (x, conv.weight, conv.bias), g.float())
+    want = torch.autograd.grad(expected, (x64, reference.weight, reference.bias), g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a.double(), b, rtol=1e-4, atol=1e-4)
+
+
+def test_only_the_slow_cases_are_widened():
+    conv, strided = conv3d(16, 8, 3), conv3d(16, 8, 2, stride=2)
+    assert conv._native_dispatch(torch.zeros(1, 16, 30, 30, 20))
+    assert not conv._native_dispatch(torch.zeros(2, 16, 30, 30, 20))  # a batch goes to oneDNN anyway
+    assert not conv._native_dispatch(torch.zeros(1, 16, 30, 43, 20))  # 16 x 30 x 43 > NATIVE_SLAB
+    assert not conv._native_dispatch(torch.zeros(1, 16, 5, 7, 9))  # tiny: the native loop is as fast
+    assert not conv._native_dispatch(torch.zeros(1, 16, 30, 30, 20, dtype=torch.float64))
+    assert not strided._native_dispatch(torch.zeros(1, 16, 30, 30, 20))  # downsampling: as fast natively
+
+
 def test_wide_kernels_refuse_a_stride_they_do_not_support():
     with pytest.raises(ValueError, match="stride"):
         conv3d(4, 4, 9, stride=2)

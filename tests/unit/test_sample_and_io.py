@@ -251,7 +251,8 @@ def test_reproduce_data_step_location_and_report(tmp_path, monkeypatch):
     assert "## Trainings" not in report
     models = tmp_path / "models"
     models.mkdir()
-    (models / "sis_geo_train.json").write_text(json.dumps({"train_seconds": 700.4, "log": []}))
+    (models / "sis_geo_train.json").write_text(json.dumps({"train_seconds": 680.3, "mask_threshold_seconds": 20.1,
+                                                          "log": []}))
     (models / "revealnet_revealnet_train.json").write_text(json.dumps({"train_seconds": 1580.0}))
     (models / "enet_metrics.json").write_text(json.dumps({"seconds": {"train": 5}}))
     metrics["trainings"] = rep._training_seconds(models)

@@ -327,15 +327,15 @@ def test_train_resume_after_interruption_equals_straight_run(tmp_path, monkeypat
 def test_the_mask_threshold_is_the_one_with_the_best_validation_masks():
     from types import SimpleNamespace
 
-    class ConfidentBelow:  # perfect masks, but only at thresholds <= 0.3 (an under-confident mask head)
+    class ConfidentBelow:  # perfect masks, at probability 0.35 (an under-confident mask head)
         config = SimpleNamespace(mask_threshold=0.5)
 
         def predict(self, sample, with_masks=True):
             ids = torch.arange(1, len(sample.boxes) + 1)
-            masks = sample.instance[None] == ids[:, None, None, None]
-            if self.config.mask_threshold > 0.3:
-                masks = torch.zeros_like(masks)
-            return Detections(sample.boxes, sample.labels, torch.ones(len(ids)), masks)
+            windows = [((0, 0, 0), 0.35 * (sample.instance == i).float()) for i in ids]
+            det = Detections(sample.boxes, sample.labels, torch.ones(len(ids)),
+                             torch.zeros((len(ids),) + sample.instance.shape, dtype=torch.bool), windows)
+            return det.thresholded(self.config.mask_threshold)
 
     model, scans = ConfidentBelow(), load_split(SAMPLE, "val")
     threshold, scores = choose_mask_threshold(model, scans)
@@ -346,6 +346,27 @@ def test_the_mask_threshold_is_the_one_with_the_best_validation_masks():
         choose_mask_threshold(model, [])
     with pytest.raises(ValueError, match="thresholds"):
         choose_mask_threshold(model, scans, thresholds=(0.5, 1.0))
+
+
+def test_one_pass_threshold_choice_scores_as_a_pass_per_threshold(scans):
+    from priors3d.eval.detection import evaluate_detector
+
+    model = geo_model(scans, rpn_post_nms_test=40).eval()
+    val = load_split(SAMPLE, "val")
+    for m in model.modules():  # random batch statistics that keep the untrained mask head's output varied
+        if isinstance(m, BatchNorm3d):
+            m.running_var.fill_(4.0)
+    det = model.predict(detection_sample(val[0]))
+    assert len(det.boxes) > 0 and len(det.mask_windows) == len(det.boxes)
+    assert torch.equal(det.thresholded(model.config.mask_threshold).masks, det.masks)
+    assert not torch.equal(det.thresholded(0.3).masks, det.thresholded(0.7).masks)
+    _, scores = choose_mask_threshold(model, val, thresholds=(0.3, 0.5, 0.7))
+    for threshold in (0.3, 0.5, 0.7):
+        model.config.mask_threshold = threshold
+        mask = evaluate_detector(model, val, progress=False)["mask"]
+        assert scores[str(threshold)] == round(100.0 * float(mask.mean[list(mask.thresholds).index(0.5)]), 2)
+    with pytest.raises(ValueError, match="mask_windows is None"):
+        model.predict(detection_sample(val[0]), with_masks=False).thresholded(0.5)
 
 
 def test_recipe_divides_the_learning_rate_by_ten_for_its_last_steps(tmp_path):

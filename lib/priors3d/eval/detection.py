@@ -85,6 +85,17 @@ def _model_device(model) -> torch.device:
     return torch.device("cpu") if parameter is None else parameter.device
 
 
+def _predictions(model, scans, boxes="observed", domain="surface", with_masks=True, progress=False, desc=""):
+    """Yield ``(sample, detections, timing)`` per scan: the scan's whole :func:`detection_sample`, ``model``'s
+    detections of it and ``{"name", "shape", "frames", "seconds"}`` of its forward pass."""
+    for scan in tqdm(scans, desc=desc, disable=not progress):
+        sample = detection_sample(scan, boxes=boxes, complete_masks=domain == "grid")
+        start = time.perf_counter()
+        det = model.predict(sample.to(_model_device(model)), with_masks=with_masks)
+        yield sample, det, {"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
+                            "seconds": round(time.perf_counter() - start, 3)}
+
+
 def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxes: str = "observed",
                       with_masks: bool = True, progress: bool = True, desc: str = "evaluate") -> dict:
     """Detection AP (box IoU) and instance AP (mask IoU) at 0.25 and 0.5 of ``model`` on whole scans.
@@ -103,12 +114,8 @@ def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxe
     """
     _check_domain(domain)
     preds, gts, voids, timings = [], [], [], []
-    for scan in tqdm(scans, desc=desc, disable=not progress):
-        sample = detection_sample(scan, boxes=boxes, complete_masks=domain == "grid")
-        start = time.perf_counter()
-        det = model.predict(sample.to(_model_device(model)), with_masks=with_masks)
-        timings.append({"name": scan.name, "shape": list(scan.grid.shape), "frames": scan.num_frames,
-                        "seconds": round(time.perf_counter() - start, 3)})
+    for sample, det, timing in _predictions(model, scans, boxes, domain, with_masks, progress, desc):
+        timings.append(timing)
         gt, void = scan_instances(sample, domain)
         gts.append(gt)
         voids.append(void)
@@ -127,17 +134,26 @@ def choose_mask_threshold(model, scans: list[Scan], thresholds=MASK_THRESHOLDS) 
     """The mask threshold of ``thresholds`` with the best mask mAP@0.5 of ``model`` on ``scans`` (the
     validation scans; a tie keeps the earlier threshold), and each threshold's mAP@0.5 (%), ``{str(t): mAP}``.
 
-    ``model.config.mask_threshold`` is set to each in turn and left at the chosen one. A model whose object
-    probabilities hover around 0.5 (3D-SIS's geometry-only mask head, ``docs/3d-sis.md`` section 7) otherwise
-    cuts away whole classes."""
+    One forward pass per scan: its detections' mask probabilities (``Detections.mask_windows``) are cut at
+    every threshold (``Detections.thresholded``), the scores :func:`evaluate_detector` gives with
+    ``model.config.mask_threshold`` set to each. That setting is left at the chosen one. A model whose
+    object probabilities hover around 0.5 (3D-SIS's geometry-only mask head, ``docs/3d-sis.md`` section 7)
+    otherwise cuts away whole classes."""
     if not scans:
         raise ValueError("scans is empty: choosing a mask threshold needs at least one scan")
     if not thresholds or any(not 0.0 < float(t) < 1.0 for t in thresholds):
         raise ValueError(f"thresholds={thresholds!r} must be a non-empty sequence of numbers in (0, 1)")
+    thresholds = [float(t) for t in thresholds]
+    preds, gts, voids = {t: [] for t in thresholds}, [], []
+    for sample, det, _ in _predictions(model, scans):
+        gt, void = scan_instances(sample)
+        gts.append(gt)
+        voids.append(void)
+        for threshold in thresholds:
+            preds[threshold].append(predicted_instances(sample, det.thresholded(threshold)))
     scores = {}  # threshold -> mask mAP@0.5 in %, None where no class has ground truth
-    for threshold in map(float, thresholds):
-        model.config.mask_threshold = threshold
-        mask = evaluate_detector(model, scans, progress=False)["mask"]
+    for threshold in thresholds:
+        mask = evaluate_instances(preds[threshold], gts, _CLASS_IDS, kind="mask", void=voids)
         value = float(mask.mean[list(mask.thresholds).index(0.5)])
         scores[threshold] = round(100.0 * value, 2) if np.isfinite(value) else None
     best = max(scores, key=lambda t: -1.0 if scores[t] is None else scores[t])

@@ -25,7 +25,7 @@ deltas, test-time NMS, mask loss weight, observed-surface boxes) are recorded, w
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -40,7 +40,7 @@ from ..nn.detector import ColorDetector, DetectorConfig
 from ..nn.mask import MaskBackbone, box_mask_logits, mask_targets
 from ..nn.matching import IGNORE, POSITIVE, Matcher
 
-__all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "STAGES"]
+__all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "window_masks", "STAGES"]
 
 #: Training stages of Section 3.6, each keeping the losses before it (1:1).
 STAGES = ("rpn", "classifier", "mask")
@@ -116,12 +116,35 @@ class Detections:
     Attributes:
         boxes: (D, 6) float32; labels: (D,) int64 thing index; scores: (D,) float32 class probability;
         masks: (D, X, Y, Z) bool per-voxel instance masks (None before the mask stage is trained).
+        mask_windows: where the masks come from, per detection ``(lo, probabilities)``: the start (3 ints) of
+            its box window and the (dx, dy, dz) float32 object probabilities over it (None without masks);
+            :meth:`thresholded` cuts them at another threshold without a second forward pass.
     """
 
     boxes: torch.Tensor
     labels: torch.Tensor
     scores: torch.Tensor
     masks: torch.Tensor | None = None
+    mask_windows: list | None = None
+
+    def thresholded(self, threshold: float) -> "Detections":
+        """These detections with masks of the voxels whose object probability is above ``threshold``."""
+        if self.mask_windows is None:
+            raise ValueError("these detections have no mask probabilities (mask_windows is None); "
+                             "predict them with with_masks=True")
+        masks = window_masks(self.mask_windows, tuple(self.masks.shape[1:]), threshold, self.masks.device)
+        return replace(self, masks=masks)
+
+
+def window_masks(windows, shape, threshold: float, device=None) -> torch.Tensor:
+    """(D, X, Y, Z) bool masks of ``shape`` from D ``(lo, probabilities)`` windows: True where a probability is
+    above ``threshold``, False outside each window."""
+    masks = torch.zeros((len(windows),) + tuple(shape), dtype=torch.bool, device=device)
+    for d, (lo, probabilities) in enumerate(windows):
+        if probabilities.numel():
+            region = tuple(slice(l, l + n) for l, n in zip(lo, probabilities.shape))
+            masks[d][region] = probabilities > threshold
+    return masks
 
 
 class SIS3D(ColorDetector):
@@ -213,7 +236,8 @@ class SIS3D(ColorDetector):
         Proposals (NMS ``rpn_nms_test``, 0.7, keeping ``rpn_post_nms_test``, 300), RoI classification with
         class-specific box refinement, detections with a class probability above ``score_threshold`` (low,
         so that average precision sees the whole ranking) reduced by per-class NMS (``detection_nms``), and,
-        if ``with_masks``, each detection's mask: its class channel inside its box, above ``mask_threshold``.
+        if ``with_masks``, each detection's mask: its class channel inside its box, above ``mask_threshold``
+        (the probabilities kept in ``mask_windows``).
         """
         was_training = self.training
         self.eval()
@@ -224,15 +248,13 @@ class SIS3D(ColorDetector):
             shape = tuple(sample.geometry.shape[1:])
             proposals, _ = self.rpn(features, shape)
             boxes, labels, scores = self.roi_head.predict(features, proposals, shape)[0]
-            masks = None
-            if with_masks:
-                masks = torch.zeros((len(boxes),) + shape, dtype=torch.bool, device=geometry.device)
-                for d, (lo, crop) in enumerate(box_mask_logits(self.mask_backbone, geometry[0],
-                                                               None if color is None else color[0], boxes, labels)):
-                    if crop.numel():
-                        region = tuple(slice(l, l + n) for l, n in zip(lo, crop.shape))
-                        masks[d][region] = torch.sigmoid(crop) > cfg.mask_threshold
-            return Detections(boxes, labels, scores, masks)
+            if not with_masks:
+                return Detections(boxes, labels, scores)
+            windows = [(lo, torch.sigmoid(crop)) for lo, crop in
+                       box_mask_logits(self.mask_backbone, geometry[0], None if color is None else color[0], boxes,
+                                       labels)]
+            masks = window_masks(windows, shape, cfg.mask_threshold, geometry.device)
+            return Detections(boxes, labels, scores, masks, windows)
         finally:
             self.train(was_training)
 

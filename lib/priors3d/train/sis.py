@@ -16,6 +16,7 @@ depend only on ``(seed, t)``, so an interrupted and resumed run gives the same m
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -107,8 +108,9 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     After the last step the mask threshold with the best validation mask mAP@0.5 among
     :data:`~priors3d.eval.detection.MASK_THRESHOLDS` is chosen (:func:`~priors3d.eval.detection.choose_mask_threshold`
     on the val split, limited like the train split) and kept in the checkpoint's ``extra``, which
-    :func:`load_sis` applies; the summary gives ``mask_threshold`` and ``mask_threshold_val_map50`` (None
-    without val scans, keeping the configuration's 0.5).
+    :func:`load_sis` applies; the summary gives ``mask_threshold``, ``mask_threshold_val_map50`` (None
+    without val scans, keeping the configuration's 0.5) and ``mask_threshold_seconds`` (the choice's time,
+    outside ``train_seconds``).
     """
     use_color, num_views = _check_variant(variant)
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
@@ -128,12 +130,15 @@ def train_sis(data_dir, out_dir, *, variant: str = "geo+5views", recipe: SISReci
     run = train_on_chunks(model, dataset, recipe, stages=recipe.stages(), seed=seed,
                           device=device, kind=CHECKPOINT_KIND, config=run_config, checkpoint=path, resume=resume,
                           overwrite=overwrite, progress=progress, desc=f"train 3D-SIS {variant}")
-    calibration = {"mask_threshold": config.mask_threshold, "mask_threshold_val_map50": None}
+    calibration = {"mask_threshold": config.mask_threshold, "mask_threshold_val_map50": None,
+                   "mask_threshold_seconds": 0.0}
     val = load_split(data_dir, "val", limit=limit_scans) if ranks().is_main else []
     if val:  # the mask threshold is chosen on the validation scans (by rank 0), kept with the model
+        start = time.perf_counter()
         threshold, scores = choose_mask_threshold(model, val)
-        calibration = {"mask_threshold": threshold, "mask_threshold_val_map50": scores}
-        add_to_checkpoint(path, kind=CHECKPOINT_KIND, **calibration)
+        calibration = {"mask_threshold": threshold, "mask_threshold_val_map50": scores,
+                       "mask_threshold_seconds": round(time.perf_counter() - start, 1)}
+        add_to_checkpoint(path, kind=CHECKPOINT_KIND, mask_threshold=threshold, mask_threshold_val_map50=scores)
     return write_training_summary(run, path.with_name(f"{path.stem}_train.json"), variant=variant, seed=seed,
                                   steps=int(sum(recipe.steps)), checkpoint=str(path), **calibration)
 
