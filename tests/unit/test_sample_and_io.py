@@ -303,7 +303,7 @@ def test_the_main_job_trains_every_model_of_a_seed_in_one_pool_longest_first(tmp
     steps[1].run(False)
     names = [name for name, _, _ in started]
     minutes = [rep.TRAINING_MINUTES[tuple(name.split()[:2])] for name in names]
-    assert minutes == sorted(minutes, reverse=True) and names[0] == "revealnet revealnet"
+    assert minutes == sorted(minutes, reverse=True) and len(set(names)) == len(names)
     first = dict((name, args) for name, args, _ in started)["revealnet revealnet"]
     assert first[:5] == ["revealnet", "--variant", "revealnet", "--seed", "0"] and "--force" in first
     assert [args[:3] for _, args, _ in started][-2:] == [["completion", "--network", n] for n in NETWORKS]
