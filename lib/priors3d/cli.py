@@ -5,6 +5,7 @@ Commands:
     bench backprojection  time the back-projection layer, all views at once vs one view at a time
     bench sparse    time the sparse 3^3 submanifold convolution against spconv's CPU forward (if installed)
     bench sis-step  where a 3D-SIS training step spends its time, the 2D features computed vs cached
+    bench memory    3D-SIS training steps with glibc's default malloc against freed memory kept
     reproduce       the main job: run every pipeline step into a results folder (resumable)
     student         write student copies of the notebooks (exercise solutions replaced by stubs)
     make-sample     regenerate the committed data sample (data_small/)
@@ -27,6 +28,8 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+
+from .memory import keep_freed_memory
 
 __all__ = ["main"]
 
@@ -89,6 +92,27 @@ def _bench_sis_step(args) -> int:
     w = result["whole_scan_colour_volume_s"]
     print(f"colour volume of the whole scan {s['whole_scan']} with its {s['whole_scan_frames']} frames: {w['computed']:.3f} s "
           f"computed, {w['cached']:.3f} s cached (ratio {result['whole_scan_computed_over_cached']:.2f})")
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def _bench_memory(args) -> int:
+    from .bench.memory import run_memory_benchmark
+    from .io import write_json
+
+    try:
+        result = run_memory_benchmark(data_dir=args.data_dir, variant=args.variant, steps=args.steps,
+                                      rounds=args.rounds)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    s = result["settings"]
+    print(f"3D-SIS {s['variant']} training steps (mask stage, all losses), {s['batch']} chunks, one torch thread, "
+          f"{s['rounds']} rounds of two child processes, {s['steps']} timed steps each")
+    for mode, m in result["means"].items():
+        print(f"  malloc {mode:<8} {m['step_s']:.3f} s per step, {m['faults_per_step']:,.0f} page faults per step")
+    print(f"ratio kept / default: {result['kept_over_default']:.2f} (same losses: {result['same_losses']})")
     if args.json:
         write_json(args.json, result)
     return 0
@@ -553,6 +577,14 @@ def build_parser() -> argparse.ArgumentParser:
     step.add_argument("--threads", type=int, default=1, help="torch threads, pinned for the run")
     step.add_argument("--json", type=Path, help="write the figures to this JSON file")
     step.set_defaults(run=_bench_sis_step)
+    memory = bench_sub.add_parser("memory", help="3D-SIS training steps with glibc's default malloc against freed "
+                                                 "memory kept (priors3d.memory)")
+    memory.add_argument("--data-dir", default=None, help="dataset folder (as for bench sis-step)")
+    memory.add_argument("--variant", default="geo+5views", help="the colour variant whose steps are timed")
+    memory.add_argument("--steps", type=int, default=6, help="timed steps per child process")
+    memory.add_argument("--rounds", type=int, default=3, help="pairs of child processes, the order alternating")
+    memory.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    memory.set_defaults(run=_bench_memory)
     sparse = bench_sub.add_parser("sparse", help="sparse 3^3 submanifold convolution: priors3d vs spconv's CPU forward")
     sparse.add_argument("--data-dir", default=None, help="dataset folder whose first test scan is used (as for "
                                                          "bench backprojection)")
@@ -694,6 +726,7 @@ def main(argv=None) -> int:
     if getattr(args, "voxel_size", None) is not None and args.voxel_size <= 0:
         print(f"error: --voxel-size={args.voxel_size} must be positive (metres)", file=sys.stderr)
         return 2
+    keep_freed_memory()  # one command per process: its steps reuse their pages (priors3d.memory)
     try:
         return args.run(args)
     finally:  # a trainer under torchrun joined a process group (only trainers import the module)

@@ -314,6 +314,29 @@ def test_proposals_sorted_inside_and_nms_clean():
     assert losses == {}  # no losses in evaluation mode
 
 
+def test_per_shape_candidates_give_every_anchor_shape_its_share_before_nms():
+    # 4 shapes (2 per level) on 6^3 cells: 864 anchors. Shape 3's objectness is made the lowest everywhere,
+    # so the global top 40 holds none of it; per shape, each keeps its best 10.
+    rpn = make_rpn(pre_nms_train=40, pre_nms_per_shape=True)
+    anchors = all_anchors(rpn)
+    shape_ids = torch.cat([torch.arange(216 * 2) % 2, 2 + torch.arange(216 * 2) % 2])
+    gen = torch.Generator().manual_seed(1)
+    scores = torch.rand(len(anchors), generator=gen) - 5.0 * (shape_ids == 3)
+    rows = torch.randperm(len(anchors), generator=gen)[:700]  # the valid anchors, in no order
+    chosen = rpn._best_per_shape(rows, scores, shape_ids, 40)
+    expected = torch.cat([rows[shape_ids[rows] == k][scores[rows[shape_ids[rows] == k]].topk(10).indices]
+                          for k in range(4)])  # the slow rule: each shape's best 10
+    assert torch.equal(chosen, expected[scores[expected].argsort(descending=True)])
+    assert torch.bincount(shape_ids[chosen], minlength=4).tolist() == [10] * 4
+    # end to end: only with per-shape candidates does a low-scoring shape reach the proposals
+    logits = torch.stack([torch.zeros(len(anchors)), scores], 1)
+    levels, deltas = (shape_ids >= 2).long(), torch.zeros(len(anchors), 6)
+    for per_shape in (True, False):
+        rpn.pre_nms_per_shape = per_shape
+        proposals = rpn._propose(anchors, levels, shape_ids, logits, deltas, VOLUME)
+        assert (proposals.scores < 0.05).any() == per_shape  # sigmoid(score - 5) < 0.05: shape 3
+
+
 def test_rpn_state_dict_carries_anchor_sizes_and_validates_inputs():
     rpn = make_rpn()
     state = rpn.state_dict()

@@ -29,7 +29,7 @@ from ..nn.frame_features import FrameFeatureCache, encoder_features
 from ..train.sis import VARIANTS, training_box_sizes
 from ..validation import check_int
 
-__all__ = ["run_sis_step_benchmark"]
+__all__ = ["run_sis_step_benchmark", "training_chunks"]
 
 
 def _colour_parts(model, chunk) -> tuple[float, float]:
@@ -82,6 +82,20 @@ def _default_layout(model):
     return twin
 
 
+def training_chunks(data_dir, variant: str, scans: int, count: int) -> tuple[list, list, dict]:
+    """The first ``scans`` training scans of ``data_dir``, ``count`` padded training chunks of them with the
+    variant's views, and the :class:`SISConfig` fields they fix (k-means anchors, voxel size), with
+    ``read_s``, the seconds the chunks took to read."""
+    train = load_split(data_dir, "train", limit=check_int("scans", scans, 1))
+    voxel_size = float(train[0].grid.voxel_size)
+    small, large = anchors_from_boxes(training_box_sizes(train), voxel_size, seed=0)
+    clock = time.perf_counter()
+    dataset = ChunkDataset(train, num_views=VARIANTS[variant][1], seed=0, pad=True)
+    chunks = [dataset[i % len(dataset)] for i in range(count)]
+    read = time.perf_counter() - clock
+    return train, chunks, dict(anchors_small=small, anchors_large=large, voxel_size=voxel_size, read_s=read)
+
+
 def run_sis_step_benchmark(data_dir=None, variant: str = "geo+5views", steps: int = 5, batch: int = 2,
                            threads: int = 1, scans: int = 6) -> dict:
     """Time 3D-SIS training steps (see the module docstring); returns the figures as a dict.
@@ -100,18 +114,11 @@ def run_sis_step_benchmark(data_dir=None, variant: str = "geo+5views", steps: in
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        train = load_split(data_dir, "train", limit=check_int("scans", scans, 1))
-        whole_scan = train[0]
-        voxel_size = float(train[0].grid.voxel_size)
-        small, large = anchors_from_boxes(training_box_sizes(train), voxel_size, seed=0)
-        views = VARIANTS[variant][1]
-        clock = time.perf_counter()
-        dataset = ChunkDataset(train, num_views=views, seed=0, pad=True)
-        chunks = [dataset[i % len(dataset)] for i in range(batch * (steps + 1))]
-        read = (time.perf_counter() - clock) / (steps + 1)
+        train, chunks, config = training_chunks(data_dir, variant, scans, batch * (steps + 1))
+        whole_scan, views = train[0], VARIANTS[variant][1]
+        read = config.pop("read_s") / (steps + 1)
         torch.manual_seed(0)
         encoder = ENetEncoder()
-        config = dict(anchors_small=small, anchors_large=large, voxel_size=voxel_size)
         geo = SIS3D(SISConfig(**config, use_color=False))
         colour = SIS3D(SISConfig(**config, use_color=True, color_channels=encoder.feature_channels), encoder)
         with tempfile.TemporaryDirectory() as folder:

@@ -8,6 +8,7 @@ Per level, :class:`RPNHead` scores every anchor (object vs background) and regre
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -103,6 +104,10 @@ class RegionProposalNetwork(nn.Module):
         pre_nms_train, post_nms_train, nms_train: proposals kept before NMS, after NMS, and the NMS
             IoU threshold in training; ``*_test`` the same in evaluation. The NMS thresholds 0.7 /
             0.3 are the dissertation's (Section 3.6); the reference's benchmark config uses 0.5 / 0.1.
+        pre_nms_per_shape: choose the ``pre_nms`` candidates per anchor shape (each of the A shapes of
+            all levels keeps its best ``ceil(pre_nms / A)``) instead of the best ``pre_nms`` of all anchors,
+            so that a shape whose objects score low (thin displays) still reaches NMS (``docs/3d-sis.md``
+            section 7). False: the global top ``pre_nms``, the reference's rule.
         smooth_l1_beta: switch point of the Huber (smooth L1) box loss. 1/9 as in Faster R-CNN's RPN;
             the reference uses sigma = 2, i.e. beta = 0.25.
         head_norm: the normalisation inside each :class:`RPNHead` (None; RevealNet: "instance").
@@ -139,6 +144,7 @@ class RegionProposalNetwork(nn.Module):
         smooth_l1_beta: float = 1.0 / 9.0,
         allow_border: bool = True,
         head_norm: str | None = None,
+        pre_nms_per_shape: bool = False,
     ):
         super().__init__()
         if len(in_channels) != len(anchor_sizes):
@@ -174,6 +180,7 @@ class RegionProposalNetwork(nn.Module):
                 raise ValueError(f"NMS thresholds must lie in [0, 1], got nms_train={nms_train!r}, nms_test={nms_test!r}")
         self.smooth_l1_beta = float(smooth_l1_beta)
         self.allow_border = bool(allow_border)
+        self.pre_nms_per_shape = bool(pre_nms_per_shape)
 
     @property
     def num_levels(self) -> int:
@@ -208,17 +215,21 @@ class RegionProposalNetwork(nn.Module):
         shape = tuple(int(d) for d in volume_shape)
         if len(shape) != 3 or min(shape) < 1:
             raise ValueError(f"volume_shape={volume_shape!r} must be 3 positive integers (X, Y, Z)")
-        logits, deltas, anchors, levels = [], [], [], []
+        logits, deltas, anchors, levels, shape_ids = [], [], [], [], []
         for level, (head, f) in enumerate(zip(self.heads, features)):
             lg, dl = head(f)
             logits.append(lg)
             deltas.append(dl)
             anchors.append(self.anchor_generator.anchors(level, f.shape[2:]))
             levels.append(torch.full((anchors[-1].shape[0],), level, dtype=torch.long, device=f.device))
+            count = self.anchor_generator.num_anchors(level)  # anchor index fastest (AnchorGenerator.anchors)
+            first = sum(self.anchor_generator.num_anchors(l) for l in range(level))
+            shape_ids.append(first + torch.arange(anchors[-1].shape[0], device=f.device) % count)
         logits, deltas = torch.cat(logits, 1), torch.cat(deltas, 1)
-        anchors, levels = torch.cat(anchors), torch.cat(levels)
+        anchors, levels, shape_ids = torch.cat(anchors), torch.cat(levels), torch.cat(shape_ids)
 
-        proposals = [self._propose(anchors, levels, logits[b].detach(), deltas[b].detach(), shape) for b in range(batch)]
+        proposals = [self._propose(anchors, levels, shape_ids, logits[b].detach(), deltas[b].detach(), shape)
+                     for b in range(batch)]
         losses: dict[str, torch.Tensor] = {}
         if self.training and gt_boxes is not None:
             if len(gt_boxes) != batch:
@@ -227,15 +238,29 @@ class RegionProposalNetwork(nn.Module):
         return proposals, losses
 
     @torch.no_grad()
-    def _propose(self, anchors, levels, logits, deltas, shape) -> Proposals:
-        """Decode, clip, drop empty boxes, top ``pre_nms`` by objectness, NMS, keep ``post_nms``."""
+    def _propose(self, anchors, levels, shape_ids, logits, deltas, shape) -> Proposals:
+        """Decode, clip, drop empty boxes, top ``pre_nms`` by objectness (per anchor shape with
+        ``pre_nms_per_shape``), NMS, keep ``post_nms``."""
         mode = self.training
         boxes = clip_boxes(self.box_coder.decode(deltas, anchors), shape)
         scores = logits.softmax(dim=1)[:, 1]
         valid = torch.nonzero(((boxes[:, 3:] - boxes[:, :3]) > 0).all(dim=1)).flatten()
-        candidates = valid[scores[valid].topk(min(self.pre_nms[mode], valid.numel())).indices]
+        if self.pre_nms_per_shape:
+            candidates = self._best_per_shape(valid, scores, shape_ids, self.pre_nms[mode])
+        else:
+            candidates = valid[scores[valid].topk(min(self.pre_nms[mode], valid.numel())).indices]
         keep = candidates[nms_3d(boxes[candidates], scores[candidates], self.nms_threshold[mode], self.post_nms[mode])]
         return Proposals(boxes[keep], scores[keep], levels[keep])
+
+    def _best_per_shape(self, rows, scores, shape_ids, count: int) -> torch.Tensor:
+        """Of ``rows`` (anchor indices), the best ``ceil(count / A)`` by score of each of the A anchor shapes,
+        best first overall."""
+        quota = math.ceil(count / sum(self.anchor_generator.num_anchors(l) for l in range(self.num_levels)))
+        rows = rows[scores[rows].argsort(descending=True)]
+        ids, grouped = torch.sort(shape_ids[rows], stable=True)  # by shape, best first within each
+        start = torch.searchsorted(ids, ids, right=False)  # where each row's shape begins
+        chosen = grouped[(torch.arange(len(ids), device=ids.device) - start) < quota]
+        return rows[chosen.sort().values]  # back to best first overall
 
     def anchor_labels(self, anchors: torch.Tensor, gt: torch.Tensor, shape: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Match anchors (N, 6) to one scan's ground truth (G, 6) with :attr:`matcher` ->
