@@ -13,7 +13,7 @@ LIB = Path(priors3d.__file__).resolve().parent
 #: eval sits below train: evaluators take a model object (the 2D encoder's trainer reports its validation
 #: mIoU), and loading trained checkpoints is the trainers' business.
 LAYERS = {
-    "classes": 0, "io": 0, "validation": 0,
+    "classes": 0, "io": 0, "validation": 0, "memory": 0,
     "geometry": 1,
     "representations": 2,
     "fusion": 3,
