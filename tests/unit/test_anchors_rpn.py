@@ -320,6 +320,7 @@ def test_per_shape_candidates_give_every_anchor_shape_its_share_before_nms():
     rpn = make_rpn(pre_nms_train=40, pre_nms_per_shape=True)
     anchors = all_anchors(rpn)
     shape_ids = torch.cat([torch.arange(216 * 2) % 2, 2 + torch.arange(216 * 2) % 2])
+    assert torch.equal(rpn._shape_ids((shape_ids >= 2).long()), shape_ids)  # derived from the levels
     gen = torch.Generator().manual_seed(1)
     scores = torch.rand(len(anchors), generator=gen) - 5.0 * (shape_ids == 3)
     rows = torch.randperm(len(anchors), generator=gen)[:700]  # the valid anchors, in no order
@@ -333,7 +334,7 @@ def test_per_shape_candidates_give_every_anchor_shape_its_share_before_nms():
     levels, deltas = (shape_ids >= 2).long(), torch.zeros(len(anchors), 6)
     for per_shape in (True, False):
         rpn.pre_nms_per_shape = per_shape
-        proposals = rpn._propose(anchors, levels, shape_ids, logits, deltas, VOLUME)
+        proposals = rpn._propose(anchors, levels, logits, deltas, VOLUME)
         assert (proposals.scores < 0.05).any() == per_shape  # sigmoid(score - 5) < 0.05: shape 3
 
 

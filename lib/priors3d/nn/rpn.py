@@ -215,21 +215,17 @@ class RegionProposalNetwork(nn.Module):
         shape = tuple(int(d) for d in volume_shape)
         if len(shape) != 3 or min(shape) < 1:
             raise ValueError(f"volume_shape={volume_shape!r} must be 3 positive integers (X, Y, Z)")
-        logits, deltas, anchors, levels, shape_ids = [], [], [], [], []
+        logits, deltas, anchors, levels = [], [], [], []
         for level, (head, f) in enumerate(zip(self.heads, features)):
             lg, dl = head(f)
             logits.append(lg)
             deltas.append(dl)
             anchors.append(self.anchor_generator.anchors(level, f.shape[2:]))
             levels.append(torch.full((anchors[-1].shape[0],), level, dtype=torch.long, device=f.device))
-            count = self.anchor_generator.num_anchors(level)  # anchor index fastest (AnchorGenerator.anchors)
-            first = sum(self.anchor_generator.num_anchors(l) for l in range(level))
-            shape_ids.append(first + torch.arange(anchors[-1].shape[0], device=f.device) % count)
         logits, deltas = torch.cat(logits, 1), torch.cat(deltas, 1)
-        anchors, levels, shape_ids = torch.cat(anchors), torch.cat(levels), torch.cat(shape_ids)
+        anchors, levels = torch.cat(anchors), torch.cat(levels)
 
-        proposals = [self._propose(anchors, levels, shape_ids, logits[b].detach(), deltas[b].detach(), shape)
-                     for b in range(batch)]
+        proposals = [self._propose(anchors, levels, logits[b].detach(), deltas[b].detach(), shape) for b in range(batch)]
         losses: dict[str, torch.Tensor] = {}
         if self.training and gt_boxes is not None:
             if len(gt_boxes) != batch:
@@ -238,7 +234,7 @@ class RegionProposalNetwork(nn.Module):
         return proposals, losses
 
     @torch.no_grad()
-    def _propose(self, anchors, levels, shape_ids, logits, deltas, shape) -> Proposals:
+    def _propose(self, anchors, levels, logits, deltas, shape) -> Proposals:
         """Decode, clip, drop empty boxes, top ``pre_nms`` by objectness (per anchor shape with
         ``pre_nms_per_shape``), NMS, keep ``post_nms``."""
         mode = self.training
@@ -246,11 +242,20 @@ class RegionProposalNetwork(nn.Module):
         scores = logits.softmax(dim=1)[:, 1]
         valid = torch.nonzero(((boxes[:, 3:] - boxes[:, :3]) > 0).all(dim=1)).flatten()
         if self.pre_nms_per_shape:
-            candidates = self._best_per_shape(valid, scores, shape_ids, self.pre_nms[mode])
+            candidates = self._best_per_shape(valid, scores, self._shape_ids(levels), self.pre_nms[mode])
         else:
             candidates = valid[scores[valid].topk(min(self.pre_nms[mode], valid.numel())).indices]
         keep = candidates[nms_3d(boxes[candidates], scores[candidates], self.nms_threshold[mode], self.post_nms[mode])]
         return Proposals(boxes[keep], scores[keep], levels[keep])
+
+    def _shape_ids(self, levels) -> torch.Tensor:
+        """(N,) anchor shape of each anchor, 0 .. A - 1 over all levels, from the (N,) level of each anchor in
+        :meth:`forward`'s order (levels in turn, the anchor index fastest within a cell)."""
+        counts = torch.tensor([self.anchor_generator.num_anchors(l) for l in range(self.num_levels)],
+                              device=levels.device)
+        starts = torch.searchsorted(levels, torch.arange(self.num_levels, device=levels.device))
+        within = torch.arange(len(levels), device=levels.device) - starts[levels]
+        return (counts.cumsum(0) - counts)[levels] + within % counts[levels]
 
     def _best_per_shape(self, rows, scores, shape_ids, count: int) -> torch.Tensor:
         """Of ``rows`` (anchor indices), the best ``ceil(count / A)`` by score of each of the A anchor shapes,
