@@ -113,6 +113,47 @@ def test_voxel_pixels_matches_the_slow_reference_on_random_views():
                                                                          np.argwhere(np.ones(grid.shape)), 0.1))
 
 
+def rough_room_views(seed, num_views=6, H=48, W=64, tol=None):
+    """A 40 x 36 x 24 grid of 5 cm voxels and views of a rough scene: each depth map is a random stack of
+    fronto-parallel blocks between 0.3 and 4 m (steps in depth everywhere), with invalid pixels. The
+    principal point is off-centre, so the shell's bound is tested at the image's far corners, and the
+    cameras stand inside and around the grid."""
+    rng = np.random.default_rng(seed)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.05, (40, 36, 24))
+    K = intrinsics(50.0, 54.0, 0.3 * W, 0.7 * H)
+    poses, depths = [], []
+    for _ in range(num_views):
+        eye = rng.uniform([-0.5, -0.5, 0.2], [2.5, 2.3, 1.5])
+        pose = look_at(eye, rng.uniform([0.5, 0.5, 0.2], [1.5, 1.3, 1.0]))
+        depth = np.full((H, W), rng.uniform(2.0, 4.0), np.float32)
+        for _ in range(12):
+            r, c = rng.integers(0, H), rng.integers(0, W)
+            depth[r:r + rng.integers(2, 20), c:c + rng.integers(2, 25)] = rng.uniform(0.3, 4.0)
+        bad = rng.random((H, W)) < 0.05
+        depth[bad] = rng.choice([0.0, np.nan, np.inf, -1.0], size=int(bad.sum()))
+        poses.append(pose)
+        depths.append(depth)
+    return np.stack(depths), np.stack(poses), K, grid
+
+
+@pytest.mark.parametrize("tol", [None, 0.02, 0.3])
+def test_only_voxels_outside_the_surface_shell_are_skipped(tol):
+    """voxel_pixels tests only the voxels of surface_shell; the table equals the numpy rule's over all voxels,
+    every visible voxel lies in the shell, and at the default tolerance the shell leaves most of the grid out
+    (so that skipping could go wrong)."""
+    for seed in range(3):
+        depth, poses, K, grid = rough_room_views(seed)
+        used = grid.voxel_size if tol is None else tol
+        pixels = voxel_pixels(depth, poses, K, grid, depth_tolerance=tol)
+        reference = per_view_reference(depth, poses, K, grid, np.argwhere(np.ones(grid.shape)), used)
+        np.testing.assert_array_equal(pixels.numpy(), reference)
+        seen = torch.as_tensor((reference >= 0).any(0)).reshape(grid.shape)
+        shell = projection.surface_shell(torch.as_tensor(depth), poses, K, grid, used)
+        assert int(seen.sum()) > 200 and bool(shell[seen].all())
+        if tol is None:
+            assert float(shell.float().mean()) < 0.5
+
+
 def test_voxel_indices_select_columns_and_chunking_changes_nothing(monkeypatch):
     depth, poses, K, grid = plane_views(1)
     full = voxel_pixels(torch.as_tensor(depth), torch.as_tensor(poses), K, grid)

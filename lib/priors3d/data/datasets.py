@@ -70,9 +70,12 @@ DATASET_FILE = "dataset.json"
 SPLITS = ("train", "val", "test")
 #: Seed of the dataset the main job makes and the lessons read.
 DATA_SEED = 0
-#: The main job's dataset: mode -> (synthetic preset, scans per split).
+#: The main job's dataset: mode -> (synthetic preset, scans per split). The compact test split has 60 scans
+#: (sofas the fewest class with 18, displays 28), so that one object moves a class's AP by a few points
+#: at most; with 20 test scans there were 6 sofas and 12 displays (docs/data.md). Scan ``i`` of a split is
+#: the same scan whatever the split's size, so a larger test split leaves training untouched.
 DATA_SETTINGS = {
-    "full": ("compact", {"train": 160, "val": 20, "test": 20}),
+    "full": ("compact", {"train": 160, "val": 20, "test": 60}),
     "quick": ("tiny", {"train": 4, "val": 2, "test": 2}),
 }
 #: Ground-truth box kinds of :func:`detection_sample` (see the module docstring).

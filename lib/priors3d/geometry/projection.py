@@ -27,6 +27,14 @@ Arithmetic: float64 throughout, written as explicit multiply-adds in a fixed ord
 per-voxel reference (:func:`priors3d.nn.backprojection.backproject_features_reference`) computes the
 very same numbers and the two agree exactly, not just up to rounding.
 
+Only voxels near a measured surface are tested (:func:`surface_shell`). A visible voxel lies within a
+distance ``R`` of the depth point of the pixel that sees it, ``R`` bounded from the depth range, the
+tolerance and the intrinsics (the derivation is in :func:`surface_shell`), so every voxel farther than ``R``
+from all depth points is invisible in every view and is left at -1 without being tested. The tested voxels
+go through the very same arithmetic, so the result is the same table, bit for bit, as testing all of them.
+In a compact scan about 7 % of the voxels are seen by any of its 40 views and the shell holds about a
+quarter of them; the test then runs on that quarter.
+
 Memory: the result is (V, N) int64, 8 bytes per view-voxel pair (40 views x 250k voxels = 80 MB). The
 intermediate float64 coordinates are computed for at most :data:`MAX_PAIRS_PER_CHUNK` view-voxel pairs at
 a time (whole views, at least one), so the working memory on top of the result stays near
@@ -47,10 +55,12 @@ import torch
 from .camera import check_intrinsics, invert_pose
 from .grid import VoxelGrid
 
-__all__ = ["MAX_PAIRS_PER_CHUNK", "check_depth_tolerance", "voxel_pixels"]
+__all__ = ["MAX_PAIRS_PER_CHUNK", "check_depth_tolerance", "surface_shell", "voxel_pixels"]
 
 #: Most view-voxel pairs whose camera coordinates are held at once inside :func:`voxel_pixels`.
 MAX_PAIRS_PER_CHUNK = 1 << 18
+#: Voxels added to :func:`surface_shell`'s dilation radius before rounding down, for float rounding.
+SHELL_MARGIN = 0.01
 
 
 def _voxel_indices(voxel_indices, grid: VoxelGrid, device=None) -> torch.Tensor:
@@ -125,6 +135,63 @@ def check_depth_tolerance(depth_tolerance, default: float | None) -> float | Non
     return tol
 
 
+def surface_shell(depth: torch.Tensor, poses, K: np.ndarray, grid: VoxelGrid, tol: float) -> torch.Tensor:
+    """(X, Y, Z) bool: the voxels that may be visible in some view, a superset of those :func:`voxel_pixels`
+    finds (``depth`` (V, H, W) metres, ``poses`` (V, 4, 4) camera-to-world, ``K`` (3, 3), ``tol`` metres).
+
+    Why it is a superset. Let a view see a voxel centre at camera coordinates (x, y, z) through pixel (col, row)
+    with depth d, and let q = (d (col - cx) / fx, d (row - cy) / fy, d) be that pixel's depth point. With
+    u = fx x / z + cx, |u - col| <= 1/2 (nearest pixel), so x - q_x = (z (u - col) + (z - d)(col - cx)) / fx
+    and |x - q_x| <= (z / 2 + tol |col - cx|) / fx, where z <= d_max + tol and |col - cx| <= max(cx, W - 1 - cx);
+    y likewise, and |z - q_z| <= tol. The centre therefore lies within R (the norm of the three bounds) of q,
+    in every axis of the world frame too. If q lies in voxel i_q (per axis), the centre's index i_c obeys
+    |i_c - i_q| < R / voxel_size + 1/2, so dilating the voxels that hold a depth point by
+    k = floor(R / voxel_size + 1/2 + :data:`SHELL_MARGIN`) voxels covers every visible voxel (the margin
+    covers float rounding). At the compact preset's 8 cm voxels, 192 x 144 depth and depths to 6 m, k = 1.
+    """
+    num_views, H, W = depth.shape
+    valid = torch.isfinite(depth) & (depth > 0)
+    shape = grid.shape
+    zero = torch.zeros((), dtype=depth.dtype, device=depth.device)
+    d = torch.where(valid, depth, zero).to(torch.float32)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    reach = 0.5 * (float(d.max()) + tol)
+    ex = (reach + tol * max(abs(cx), abs(W - 1 - cx))) / fx
+    ey = (reach + tol * max(abs(cy), abs(H - 1 - cy))) / fy
+    k = math.floor(math.sqrt(ex * ex + ey * ey + tol * tol) / grid.voxel_size + 0.5 + SHELL_MARGIN)
+    padded = [n + 2 * k for n in shape]  # depth points up to k voxels outside the grid count too
+    if k >= max(shape) or math.prod(padded) >= 1 << 24:  # far depths: the shell would hold (nearly) every voxel
+        return torch.ones(shape, dtype=torch.bool, device=depth.device)
+    # voxel coordinates of every pixel's depth point in the grid padded by k, (V, H W, 3), in float32: its
+    # rounding (below 1e-4 voxels for grids of a few hundred voxels) is far inside SHELL_MARGIN
+    c2w = torch.as_tensor(np.asarray(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses,
+                                     dtype=np.float64), dtype=torch.float64, device=depth.device)
+    origin = torch.as_tensor(np.asarray(grid.origin, dtype=np.float64), dtype=torch.float64, device=depth.device)
+    scale = (c2w[:, :3, :3].transpose(1, 2) / grid.voxel_size).to(torch.float32)
+    shift = ((c2w[:, :3, 3] - origin) / grid.voxel_size + k).to(torch.float32)[:, None, :]
+    f32 = dict(dtype=torch.float32, device=depth.device)
+    rows = ((torch.arange(H, **f32) - cy) / fy)[None, :, None]  # (1, H, 1): the ray at depth 1 is (rx, ry, 1)
+    cols = ((torch.arange(W, **f32) - cx) / fx)[None, None, :]  # (1, 1, W)
+    cell = torch.stack([torch.floor(d * (cols * scale[:, 0, a, None, None] + rows * scale[:, 1, a, None, None]
+                                         + scale[:, 2, a, None, None]) + shift[:, 0, a, None, None])
+                        for a in range(3)], -1).reshape(num_views, -1, 3)
+    size = torch.tensor(padded, **f32)
+    kept = valid.reshape(num_views, -1) & (cell.amin(-1) >= 0) & ((cell - size).amax(-1) < 0)
+    dropped = padded[0] * padded[1] * padded[2]  # one extra cell takes every point not kept
+    # the linear index in float32 is exact: the padded grid has fewer than 2^24 cells
+    flat = (cell[..., 0] * padded[1] + cell[..., 1]) * padded[2] + cell[..., 2]
+    marks = torch.zeros(dropped + 1, dtype=torch.float32, device=depth.device)
+    marks[torch.where(kept, flat, float(dropped)).to(torch.int64)] = 1.0
+    marks = marks[:dropped].reshape(padded)
+    shell = marks[None, None]
+    for axis in range(3):  # a cube of side 2k + 1 around each mark, as three 1D max filters
+        size, pad = [1, 1, 1], [0, 0, 0]
+        size[axis], pad[axis] = 2 * k + 1, k
+        shell = torch.nn.functional.max_pool3d(shell, tuple(size), stride=1, padding=tuple(pad))
+    X, Y, Z = shape
+    return shell[0, 0, k:k + X, k:k + Y, k:k + Z] > 0
+
+
 def voxel_pixels(depth, poses, K, grid: VoxelGrid, depth_tolerance: float | None = None,
                  voxel_indices=None) -> torch.Tensor:
     """The depth-map pixel at which each view sees each voxel, or -1 (Sections 3.5.1, 4.4.1 and 4.5.1).
@@ -159,9 +226,13 @@ def voxel_pixels(depth, poses, K, grid: VoxelGrid, depth_tolerance: float | None
     tol = check_depth_tolerance(depth_tolerance, grid.voxel_size)
     device = depth.device
     idx = _voxel_indices(voxel_indices, grid, device)
+    out = torch.full((num_views, idx.shape[0]), -1, dtype=torch.int64, device=device)
+    if num_views == 0 or idx.shape[0] == 0:
+        return out
+    tested = torch.nonzero(surface_shell(depth, poses, K, grid, tol)[idx[:, 0], idx[:, 1], idx[:, 2]])[:, 0]
+    idx = idx[tested]  # the others are invisible in every view (surface_shell): they stay -1
     N = idx.shape[0]
-    out = torch.full((num_views, N), -1, dtype=torch.int64, device=device)
-    if num_views == 0 or N == 0:
+    if N == 0:
         return out
 
     f64 = dict(dtype=torch.float64, device=device)
@@ -184,5 +255,5 @@ def voxel_pixels(depth, poses, K, grid: VoxelGrid, depth_tolerance: float | None
         pixel = torch.where(inside, row * W + col, torch.zeros((), **f64)).to(torch.int64)
         d = torch.gather(flat_depth[s:s + step], 1, pixel).to(torch.float64)
         visible = inside & torch.isfinite(d) & (d > 0) & ((z - d).abs() <= tol)
-        out[s:s + step] = torch.where(visible, pixel, -1)
+        out[s:s + step, tested] = torch.where(visible, pixel, -1)
     return out

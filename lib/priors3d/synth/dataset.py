@@ -69,7 +69,7 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import CLASSES
-from ..data.datasets import DATASET_FILE, SPLITS, scan_name
+from ..data.datasets import DATA_SETTINGS, DATASET_FILE, SPLITS, scan_name
 from ..data.scan import SCAN_FORMAT, is_valid_scan, load_scan, save_scan, sidecar_path
 from ..io import read_json, write_json
 from .build import PRESETS
@@ -77,10 +77,11 @@ from .build import PRESETS
 __all__ = ["DEFAULT_COUNTS", "scan_seeds", "parse_counts", "generate_dataset", "format_summary",
            "DatasetMismatchError", "ForeignFolderError", "GenerationInterrupted"]
 
-#: Scans per split for each preset. Compact: about 1.1-1.5 s per scan and core, so 200 scans take
-#: roughly 2-3 minutes on two cores. Tiny: a few seconds, for tests and quick runs.
+#: Scans per split for each preset. Compact: the main job's (:data:`~priors3d.data.datasets.DATA_SETTINGS`),
+#: about 1.1-1.5 s per scan and core, so its 240 scans take roughly 3 minutes on two cores. Tiny: a few
+#: seconds, for tests and quick runs.
 DEFAULT_COUNTS = {
-    "compact": {"train": 160, "val": 20, "test": 20},
+    "compact": dict(DATA_SETTINGS["full"][1]),
     "tiny": {"train": 6, "val": 2, "test": 2},
 }
 THING_NAMES = [c.name for c in CLASSES if c.is_thing]
