@@ -33,7 +33,7 @@ tolerance and the intrinsics (the derivation is in :func:`surface_shell`), so ev
 from all depth points is invisible in every view and is left at -1 without being tested. The tested voxels
 go through the very same arithmetic, so the result is the same table, bit for bit, as testing all of them.
 In a compact scan about 7 % of the voxels are seen by any of its 40 views and the shell holds about a
-quarter of them; the test then runs on that quarter.
+fifth of the grid; the whole table then takes 0.66x the time of testing every voxel (docs/benchmarks.md).
 
 Memory: the result is (V, N) int64, 8 bytes per view-voxel pair (40 views x 250k voxels = 80 MB). The
 intermediate float64 coordinates are computed for at most :data:`MAX_PAIRS_PER_CHUNK` view-voxel pairs at
