@@ -27,7 +27,7 @@ Arithmetic: float64 throughout, written as explicit multiply-adds in a fixed ord
 per-voxel reference (:func:`priors3d.nn.backprojection.backproject_features_reference`) computes the
 very same numbers and the two agree exactly, not just up to rounding.
 
-Only voxels near a measured surface are tested (:func:`surface_shell`). A visible voxel lies within a
+Over the whole grid, only voxels near a measured surface are tested (:func:`surface_shell`). A visible voxel lies within a
 distance ``R`` of the depth point of the pixel that sees it, ``R`` bounded from the depth range, the
 tolerance and the intrinsics (the derivation is in :func:`surface_shell`), so every voxel farther than ``R``
 from all depth points is invisible in every view and is left at -1 without being tested. The tested voxels
@@ -229,8 +229,11 @@ def voxel_pixels(depth, poses, K, grid: VoxelGrid, depth_tolerance: float | None
     out = torch.full((num_views, idx.shape[0]), -1, dtype=torch.int64, device=device)
     if num_views == 0 or idx.shape[0] == 0:
         return out
-    tested = torch.nonzero(surface_shell(depth, poses, K, grid, tol)[idx[:, 0], idx[:, 1], idx[:, 2]])[:, 0]
-    idx = idx[tested]  # the others are invisible in every view (surface_shell): they stay -1
+    # the whole grid: test only the shell's voxels, the others are invisible in every view and stay -1; a
+    # subset (a chunk's object voxels) is tested as given, since the shell would cost more than it saves
+    tested = (torch.nonzero(surface_shell(depth, poses, K, grid, tol).reshape(-1))[:, 0] if voxel_indices is None
+              else torch.arange(idx.shape[0], device=device))
+    idx = idx[tested]
     N = idx.shape[0]
     if N == 0:
         return out
