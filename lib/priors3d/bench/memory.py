@@ -19,18 +19,16 @@ import resource
 import subprocess
 import sys
 import tempfile
-import time
 
 import torch
 
 from ..data.datasets import default_data_dir
 from ..memory import keep_freed_memory
-from ..models.sis import SIS3D, SISConfig
 from ..nn.enet import ENetEncoder
 from ..nn.frame_features import FrameFeatureCache
 from ..train.sis import VARIANTS
 from ..validation import check_int
-from .sis_step import training_chunks
+from .sis_step import colour_model, mask_stage_step, training_chunks
 
 __all__ = ["run_memory_benchmark", "MODES"]
 
@@ -44,21 +42,16 @@ def _child(mode: str, data_dir, variant: str, steps: int, batch: int, scans: int
     _, chunks, config = training_chunks(data_dir, variant, scans, batch * (steps + 1))
     config.pop("read_s")
     torch.manual_seed(0)
-    encoder = ENetEncoder()
-    model = SIS3D(SISConfig(**config, use_color=True, color_channels=encoder.feature_channels), encoder).train()
+    model = colour_model(config, ENetEncoder())
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     seconds, faults = 0.0, 0
     with tempfile.TemporaryDirectory() as folder:
         model.use_feature_cache(FrameFeatureCache(folder))
         for t in range(steps + 1):  # step 0 warms up
-            before, clock = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
-            losses = model.losses(chunks[t * batch:(t + 1) * batch], "mask", generator=torch.Generator().manual_seed(t))
-            optimizer.zero_grad(set_to_none=True)
-            loss = sum(losses.values())
-            loss.backward()
-            optimizer.step()
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            forward_s, backward_s, loss = mask_stage_step(model, optimizer, chunks[t * batch:(t + 1) * batch], t)
             if t:
-                seconds += time.perf_counter() - clock
+                seconds += forward_s + backward_s
                 faults += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     return {"mode": mode, "kept": kept, "step_s": seconds / steps, "faults_per_step": faults / steps,
             "last_loss": float(loss)}

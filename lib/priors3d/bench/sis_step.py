@@ -29,7 +29,7 @@ from ..nn.frame_features import FrameFeatureCache, encoder_features
 from ..train.sis import VARIANTS, training_box_sizes
 from ..validation import check_int
 
-__all__ = ["run_sis_step_benchmark", "training_chunks"]
+__all__ = ["run_sis_step_benchmark", "training_chunks", "colour_model", "mask_stage_step"]
 
 
 def _colour_parts(model, chunk) -> tuple[float, float]:
@@ -48,6 +48,24 @@ def _colour_parts(model, chunk) -> tuple[float, float]:
     return features_s, projection_s
 
 
+def colour_model(config: dict, encoder: ENetEncoder) -> SIS3D:
+    """A colour 3D-SIS (:class:`SISConfig` with ``config``'s fields, e.g. :func:`training_chunks`') on ``encoder``."""
+    return SIS3D(SISConfig(**config, use_color=True, color_channels=encoder.feature_channels), encoder)
+
+
+def mask_stage_step(model: SIS3D, optimizer, chunk, t: int) -> tuple[float, float, torch.Tensor]:
+    """One training step of the mask stage (every loss of Section 3.6) on ``chunk``, its sampling seeded by
+    ``t``: seconds of the forward pass and of backward + update, and the summed loss."""
+    start = time.perf_counter()
+    losses = model.train().losses(chunk, "mask", generator=torch.Generator().manual_seed(t))
+    middle = time.perf_counter()
+    optimizer.zero_grad(set_to_none=True)
+    loss = sum(losses.values())
+    loss.backward()
+    optimizer.step()
+    return middle - start, time.perf_counter() - middle, loss
+
+
 def _time_steps(models: dict, samples, batch: int, steps: int) -> dict:
     """Mean seconds per step of each model in ``models`` (mode name -> SIS3D), their steps interleaved: the
     forward pass (and its colour parts), backward + update, the whole step."""
@@ -59,17 +77,10 @@ def _time_steps(models: dict, samples, batch: int, steps: int) -> dict:
     for t in range(steps + 1):  # step 0 warms up (allocations, the cache's first pass)
         chunk = samples[(t * batch) % len(samples):][:batch]
         for mode in order[t % len(order):] + order[:t % len(order)]:
-            model, optimizer = models[mode].train(), optimizers[mode]
-            start = time.perf_counter()
-            losses = model.losses(chunk, "mask", generator=torch.Generator().manual_seed(t))
-            middle = time.perf_counter()
-            optimizer.zero_grad(set_to_none=True)
-            sum(losses.values()).backward()
-            optimizer.step()
-            end = time.perf_counter()
+            forward_s, backward_s, _ = mask_stage_step(models[mode], optimizers[mode], chunk, t)
             if t:
-                features_s, projection_s = _colour_parts(model, chunk)
-                for key, value in zip(parts, (middle - start, features_s, projection_s, end - middle)):
+                features_s, projection_s = _colour_parts(models[mode], chunk)
+                for key, value in zip(parts, (forward_s, features_s, projection_s, backward_s)):
                     totals[mode][key] += value
     means = {mode: {k: v / steps for k, v in total.items()} for mode, total in totals.items()}
     return {mode: {**m, "step": m["forward"] + m["backward_update"]} for mode, m in means.items()}
@@ -120,7 +131,7 @@ def run_sis_step_benchmark(data_dir=None, variant: str = "geo+5views", steps: in
         torch.manual_seed(0)
         encoder = ENetEncoder()
         geo = SIS3D(SISConfig(**config, use_color=False))
-        colour = SIS3D(SISConfig(**config, use_color=True, color_channels=encoder.feature_channels), encoder)
+        colour = colour_model(config, encoder)
         with tempfile.TemporaryDirectory() as folder:
             cached = copy.deepcopy(colour).use_feature_cache(FrameFeatureCache(folder))
             models = {"geo": geo, "geo, default layout": _default_layout(geo),

@@ -107,10 +107,16 @@ def _check_depth_stack(depth, name: str = "depth") -> torch.Tensor:
     return depth
 
 
-def _world_to_camera(poses, num_views: int) -> np.ndarray:
-    arr = poses.detach().cpu().numpy() if isinstance(poses, torch.Tensor) else np.asarray(poses, dtype=np.float64)
+def _pose_array(poses, num_views: int) -> np.ndarray:
+    """(V, 4, 4) float64 camera-to-world poses from numpy or torch; ValueError unless V = ``num_views``."""
+    arr = np.asarray(poses.detach().cpu().numpy() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
     if arr.shape != (num_views, 4, 4):
         raise ValueError(f"poses must have shape ({num_views}, 4, 4) to match depth, got {arr.shape}")
+    return arr
+
+
+def _world_to_camera(poses, num_views: int) -> np.ndarray:
+    arr = _pose_array(poses, num_views)
     inverses = []
     for n, pose in enumerate(arr):
         try:
@@ -164,8 +170,7 @@ def surface_shell(depth: torch.Tensor, poses, K: np.ndarray, grid: VoxelGrid, to
         return torch.ones(shape, dtype=torch.bool, device=depth.device)
     # voxel coordinates of every pixel's depth point in the grid padded by k, (V, H W, 3), in float32: its
     # rounding (below 1e-4 voxels for grids of a few hundred voxels) is far inside SHELL_MARGIN
-    c2w = torch.as_tensor(np.asarray(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses,
-                                     dtype=np.float64), dtype=torch.float64, device=depth.device)
+    c2w = torch.as_tensor(_pose_array(poses, num_views), dtype=torch.float64, device=depth.device)
     origin = torch.as_tensor(np.asarray(grid.origin, dtype=np.float64), dtype=torch.float64, device=depth.device)
     scale = (c2w[:, :3, :3].transpose(1, 2) / grid.voxel_size).to(torch.float32)
     shift = ((c2w[:, :3, 3] - origin) / grid.voxel_size + k).to(torch.float32)[:, None, :]
@@ -175,8 +180,8 @@ def surface_shell(depth: torch.Tensor, poses, K: np.ndarray, grid: VoxelGrid, to
     cell = torch.stack([torch.floor(d * (cols * scale[:, 0, a, None, None] + rows * scale[:, 1, a, None, None]
                                          + scale[:, 2, a, None, None]) + shift[:, 0, a, None, None])
                         for a in range(3)], -1).reshape(num_views, -1, 3)
-    size = torch.tensor(padded, **f32)
-    kept = valid.reshape(num_views, -1) & (cell.amin(-1) >= 0) & ((cell - size).amax(-1) < 0)
+    extent = torch.tensor(padded, **f32)
+    kept = valid.reshape(num_views, -1) & (cell.amin(-1) >= 0) & ((cell - extent).amax(-1) < 0)
     dropped = padded[0] * padded[1] * padded[2]  # one extra cell takes every point not kept
     # the linear index in float32 is exact: the padded grid has fewer than 2^24 cells
     flat = (cell[..., 0] * padded[1] + cell[..., 1]) * padded[2] + cell[..., 2]
@@ -185,9 +190,9 @@ def surface_shell(depth: torch.Tensor, poses, K: np.ndarray, grid: VoxelGrid, to
     marks = marks[:dropped].reshape(padded)
     shell = marks[None, None]
     for axis in range(3):  # a cube of side 2k + 1 around each mark, as three 1D max filters
-        size, pad = [1, 1, 1], [0, 0, 0]
-        size[axis], pad[axis] = 2 * k + 1, k
-        shell = torch.nn.functional.max_pool3d(shell, tuple(size), stride=1, padding=tuple(pad))
+        window, pad = [1, 1, 1], [0, 0, 0]
+        window[axis], pad[axis] = 2 * k + 1, k
+        shell = torch.nn.functional.max_pool3d(shell, tuple(window), stride=1, padding=tuple(pad))
     X, Y, Z = shape
     return shell[0, 0, k:k + X, k:k + Y, k:k + Z] > 0
 
