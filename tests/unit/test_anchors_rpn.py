@@ -1,5 +1,6 @@
 """Anchors, the matcher and sampler, and the 3D-RPN: layouts, labels, losses and proposals."""
 
+import itertools
 import math
 
 import numpy as np
@@ -336,6 +337,33 @@ def test_per_shape_candidates_give_every_anchor_shape_its_share_before_nms():
         rpn.pre_nms_per_shape = per_shape
         proposals = rpn._propose(anchors, levels, logits, deltas, VOLUME)
         assert (proposals.scores < 0.05).any() == per_shape  # sigmoid(score - 5) < 0.05: shape 3
+
+
+def test_peak_candidates_are_the_local_maxima_of_each_anchor_shape():
+    # 4 shapes (2 per level) on 6^3 cells. The slow rule: an anchor is a peak when no anchor of its shape in
+    # the 3 x 3 x 3 cells around its own scores higher.
+    rpn = make_rpn(pre_nms_train=40, pre_nms_peaks=True)
+    anchors, grids = all_anchors(rpn), [(6, 6, 6), (6, 6, 6)]
+    scores = torch.rand(len(anchors), generator=torch.Generator().manual_seed(2))
+    peaks = rpn._peaks(scores, grids)
+    grid = scores.reshape(2, 6, 6, 6, 2)  # level, cell x, y, z, the level's shape
+    expected = torch.zeros_like(grid, dtype=torch.bool)
+    for level, x, y, z, a in itertools.product(range(2), range(6), range(6), range(6), range(2)):
+        around = grid[level, max(x - 1, 0):x + 2, max(y - 1, 0):y + 2, max(z - 1, 0):z + 2, a]
+        expected[level, x, y, z, a] = grid[level, x, y, z, a] >= around.max()
+    assert torch.equal(peaks, expected.reshape(-1)) and 0 < int(peaks.sum()) < len(anchors) // 10
+    with pytest.raises(ValueError, match="grids"):
+        rpn._peaks(scores, [(6, 6, 6)])
+    # end to end: every proposal comes from a peak; without the rule, non-peak anchors are proposed too
+    logits = torch.stack([torch.zeros(len(anchors)), scores], 1)
+    probabilities = logits.softmax(dim=1)[:, 1]
+    peak_scores = set(probabilities[rpn._peaks(probabilities, grids)].tolist())
+    levels, deltas = (torch.arange(len(anchors)) >= 432).long(), torch.zeros(len(anchors), 6)
+    for rule in (True, False):
+        rpn.pre_nms_peaks = rule
+        proposals = rpn._propose(anchors, levels, logits, deltas, VOLUME, grids)
+        assert len(proposals) > 0
+        assert all(s in peak_scores for s in proposals.scores.tolist()) == rule
 
 
 def test_rpn_state_dict_carries_anchor_sizes_and_validates_inputs():

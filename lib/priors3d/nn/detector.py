@@ -56,6 +56,7 @@ class DetectorConfig(JsonConfig):
     rpn_post_nms_train: int = 128
     rpn_post_nms_test: int = 300
     rpn_pre_nms_per_shape: bool = False  # RegionProposalNetwork.pre_nms_per_shape (docs/3d-sis.md section 7)
+    rpn_pre_nms_peaks: bool = False  # RegionProposalNetwork.pre_nms_peaks (docs/3d-sis.md section 7)
     # classifier proposals (Section 3.6: 16 per scan; 64 here) and its detections
     cls_batch: int = 64
     cls_fg_threshold: float = 0.5
@@ -133,7 +134,7 @@ class ColorDetector(nn.Module):
             batch_size_per_scan=cfg.rpn_batch, balance_boxes=cfg.rpn_balance_boxes,
             nms_train=cfg.rpn_nms_train, nms_test=cfg.rpn_nms_test,
             post_nms_train=cfg.rpn_post_nms_train, post_nms_test=cfg.rpn_post_nms_test, head_norm=head_norm,
-            pre_nms_per_shape=cfg.rpn_pre_nms_per_shape)
+            pre_nms_per_shape=cfg.rpn_pre_nms_per_shape, pre_nms_peaks=cfg.rpn_pre_nms_peaks)
 
     def _build_roi_head(self, in_channels: int, stride: int, level_to_map: Sequence[int],
                         rpn: RegionProposalNetwork) -> RoIHead:

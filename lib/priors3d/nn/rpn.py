@@ -108,6 +108,11 @@ class RegionProposalNetwork(nn.Module):
             all levels keeps its best ``ceil(pre_nms / A)``) instead of the best ``pre_nms`` of all anchors,
             so that a shape whose objects score low (thin displays) still reaches NMS (``docs/3d-sis.md``
             section 7). False: the global top ``pre_nms``, the reference's rule.
+        pre_nms_peaks: only anchors whose objectness is the largest of their shape's anchors in the 3 x 3 x 3
+            cells around their own (ties all kept) are candidates (:meth:`_peaks`): an object whose anchors
+            score high over many cells then gives one candidate per shape instead of hundreds, and a thin
+            object's best anchor reaches the candidates (``docs/3d-sis.md`` section 7). False: every anchor,
+            the reference's rule.
         smooth_l1_beta: switch point of the Huber (smooth L1) box loss. 1/9 as in Faster R-CNN's RPN;
             the reference uses sigma = 2, i.e. beta = 0.25.
         head_norm: the normalisation inside each :class:`RPNHead` (None; RevealNet: "instance").
@@ -145,6 +150,7 @@ class RegionProposalNetwork(nn.Module):
         allow_border: bool = True,
         head_norm: str | None = None,
         pre_nms_per_shape: bool = False,
+        pre_nms_peaks: bool = False,
     ):
         super().__init__()
         if len(in_channels) != len(anchor_sizes):
@@ -181,6 +187,7 @@ class RegionProposalNetwork(nn.Module):
         self.smooth_l1_beta = float(smooth_l1_beta)
         self.allow_border = bool(allow_border)
         self.pre_nms_per_shape = bool(pre_nms_per_shape)
+        self.pre_nms_peaks = bool(pre_nms_peaks)
 
     @property
     def num_levels(self) -> int:
@@ -225,7 +232,9 @@ class RegionProposalNetwork(nn.Module):
         logits, deltas = torch.cat(logits, 1), torch.cat(deltas, 1)
         anchors, levels = torch.cat(anchors), torch.cat(levels)
 
-        proposals = [self._propose(anchors, levels, logits[b].detach(), deltas[b].detach(), shape) for b in range(batch)]
+        grids = [tuple(int(n) for n in f.shape[2:]) for f in features]
+        proposals = [self._propose(anchors, levels, logits[b].detach(), deltas[b].detach(), shape, grids)
+                     for b in range(batch)]
         losses: dict[str, torch.Tensor] = {}
         if self.training and gt_boxes is not None:
             if len(gt_boxes) != batch:
@@ -234,19 +243,39 @@ class RegionProposalNetwork(nn.Module):
         return proposals, losses
 
     @torch.no_grad()
-    def _propose(self, anchors, levels, logits, deltas, shape) -> Proposals:
-        """Decode, clip, drop empty boxes, top ``pre_nms`` by objectness (per anchor shape with
+    def _propose(self, anchors, levels, logits, deltas, shape, grids=None) -> Proposals:
+        """Decode, clip, drop empty boxes (and anchors that are no peak, with ``pre_nms_peaks``: ``grids`` the
+        (x, y, z) cells of each level), top ``pre_nms`` by objectness (per anchor shape with
         ``pre_nms_per_shape``), NMS, keep ``post_nms``."""
         mode = self.training
         boxes = clip_boxes(self.box_coder.decode(deltas, anchors), shape)
         scores = logits.softmax(dim=1)[:, 1]
         valid = torch.nonzero(((boxes[:, 3:] - boxes[:, :3]) > 0).all(dim=1)).flatten()
+        if self.pre_nms_peaks:
+            if grids is None:
+                raise ValueError("pre_nms_peaks needs grids, the (x, y, z) cells of each level")
+            valid = valid[self._peaks(scores, grids)[valid]]
         if self.pre_nms_per_shape:
             candidates = self._best_per_shape(valid, scores, self._shape_ids(levels), self.pre_nms[mode])
         else:
             candidates = valid[scores[valid].topk(min(self.pre_nms[mode], valid.numel())).indices]
         keep = candidates[nms_3d(boxes[candidates], scores[candidates], self.nms_threshold[mode], self.post_nms[mode])]
         return Proposals(boxes[keep], scores[keep], levels[keep])
+
+    def _peaks(self, scores, grids) -> torch.Tensor:
+        """(N,) bool: the anchors whose score is the largest of their shape's anchors in the 3 x 3 x 3 cells
+        around their own (ties all kept); ``scores`` (N,) in :meth:`forward`'s order (levels in turn, cells x, y,
+        z, then the anchor), ``grids`` the (x, y, z) cells of each level."""
+        masks, start = [], 0
+        for level, cells in enumerate(grids):
+            count = math.prod(cells) * self.anchor_generator.num_anchors(level)
+            level_scores = scores[start:start + count].reshape(*cells, -1).permute(3, 0, 1, 2)[None]
+            peak = level_scores >= F.max_pool3d(level_scores, 3, stride=1, padding=1)
+            masks.append(peak[0].permute(1, 2, 3, 0).reshape(-1))
+            start += count
+        if start != len(scores):
+            raise ValueError(f"grids {grids} hold {start} anchors, scores {len(scores)}")
+        return torch.cat(masks)
 
     def _shape_ids(self, levels) -> torch.Tensor:
         """(N,) anchor shape of each anchor, 0 .. A - 1 over all levels, from the (N,) level of each anchor in
