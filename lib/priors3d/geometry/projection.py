@@ -27,10 +27,10 @@ Arithmetic: float64 throughout, written as explicit multiply-adds in a fixed ord
 per-voxel reference (:func:`priors3d.nn.backprojection.backproject_features_reference`) computes the
 very same numbers and the two agree exactly, not just up to rounding.
 
-Over the whole grid, only voxels near a measured surface are tested (:func:`surface_shell`). A visible voxel lies within a
-distance ``R`` of the depth point of the pixel that sees it, ``R`` bounded from the depth range, the
-tolerance and the intrinsics (the derivation is in :func:`surface_shell`), so every voxel farther than ``R``
-from all depth points is invisible in every view and is left at -1 without being tested. The tested voxels
+Over the whole grid, only voxels near a measured surface are tested (:func:`surface_shell`). A visible
+voxel lies within a distance ``R`` of the depth point of the pixel that sees it, ``R`` bounded from the depth
+range, the tolerance and the intrinsics (the derivation is in :func:`surface_shell`), so every voxel farther
+than ``R`` from all depth points is invisible in every view and is left at -1 without being tested. The tested voxels
 go through the very same arithmetic, so the result is the same table, bit for bit, as testing all of them.
 In a compact scan about 7 % of the voxels are seen by any of its 40 views and the shell holds about a
 fifth of the grid; the whole table then takes 0.66x the time of testing every voxel (docs/benchmarks.md).
