@@ -13,6 +13,8 @@ from priors3d.nn import (
     ProposalTargets,
     classifier_losses,
     decode_detections,
+    jitter_boxes,
+    roi_align_3d,
     roi_pool_3d,
     sample_proposals,
 )
@@ -78,20 +80,21 @@ def test_roi_pool_gradient_reaches_only_bin_maxima():
     assert (features.grad > 0).sum() < features.numel() / 2
 
 
-def test_roi_pool_gradient_passes_gradcheck_and_is_the_same_on_two_threads():
+@pytest.mark.parametrize("pool", [roi_pool_3d, roi_align_3d])
+def test_roi_pool_gradient_passes_gradcheck_and_is_the_same_on_two_threads(pool):
     gen = torch.Generator().manual_seed(2)
     features = torch.randn(2, 3, 5, 4, 6, dtype=torch.float64, generator=gen, requires_grad=True)
     lo = torch.rand(9, 3, generator=gen, dtype=torch.float64) * 16
     boxes = torch.cat([lo, lo + 2 + torch.rand(9, 3, generator=gen, dtype=torch.float64) * 10], 1)
     batch_index = torch.tensor([0, 1, 0, 1, 0, 0, 1, 1, 0])  # overlapping RoIs share maxima
-    assert torch.autograd.gradcheck(lambda f: roi_pool_3d(f, boxes, batch_index, 0.25, 2), (features,))
+    assert torch.autograd.gradcheck(lambda f: pool(f, boxes, batch_index, 0.25, 2), (features,))
     g = torch.randn(9, 3, 2, 2, 2, dtype=torch.float64, generator=gen)
     previous = torch.get_num_threads()
     grads = []
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            grads.append(torch.autograd.grad(roi_pool_3d(features, boxes, batch_index, 0.25, 2), features, g)[0])
+            grads.append(torch.autograd.grad(pool(features, boxes, batch_index, 0.25, 2), features, g)[0])
     finally:
         torch.set_num_threads(previous)
     assert torch.equal(grads[0], grads[1])
@@ -105,6 +108,70 @@ def test_roi_pool_validates_inputs():
         roi_pool_3d(f, torch.zeros(1, 6), torch.ones(1, dtype=torch.long), 0.25)
     with pytest.raises(ValueError, match="spatial_scale"):
         roi_pool_3d(f, torch.zeros(1, 6), torch.zeros(1, dtype=torch.long), 0.0)
+
+
+def slow_roi_align(features, boxes, batch_index, scale, P, n):
+    """Each bin's max over its n^3 sample points, each point interpolated from its 8 neighbouring cell centres
+    (a cell's value sits at its centre; cells outside the map count 0), one point at a time in numpy."""
+    features = features.numpy()
+    R, (B, C, *dims) = len(boxes), features.shape
+    out = np.full((R, C, P, P, P), -np.inf)
+
+    def value(b, point):
+        base = [math.floor(u - 0.5) for u in point]
+        total = np.zeros(C)
+        for corner in np.ndindex(2, 2, 2):
+            cell = [i + c for i, c in zip(base, corner)]
+            if all(0 <= i < n_d for i, n_d in zip(cell, dims)):
+                weight = np.prod([1 - abs(u - 0.5 - i) for u, i in zip(point, cell)])
+                total += weight * features[b, :, cell[0], cell[1], cell[2]]
+        return total
+
+    for r in range(R):
+        box, b = boxes[r].tolist(), int(batch_index[r])
+        lo, hi = [box[d] * scale for d in range(3)], [box[d + 3] * scale for d in range(3)]
+        for bins in np.ndindex(P, P, P):
+            for q in np.ndindex(n, n, n):
+                point = [lo[d] + (hi[d] - lo[d]) * (bins[d] + (q[d] + 0.5) / n) / P for d in range(3)]
+                out[r, :, bins[0], bins[1], bins[2]] = np.maximum(out[r, :, bins[0], bins[1], bins[2]], value(b, point))
+    return torch.from_numpy(out)
+
+
+def test_roi_align_matches_slow_reference():
+    gen = torch.Generator().manual_seed(3)
+    features = torch.randn(2, 3, 7, 6, 5, dtype=torch.float64, generator=gen)
+    lo = torch.rand(8, 3, generator=gen, dtype=torch.float64) * 24 - 2
+    boxes = torch.cat([lo, lo + 0.5 + torch.rand(8, 3, generator=gen, dtype=torch.float64) * 12], 1)
+    boxes = torch.cat([boxes, torch.tensor([[-9.0, 0, 0, -5, 4, 4]], dtype=torch.float64)])
+    batch_index = torch.randint(2, (9,), generator=gen)
+    for P, n in ((2, 1), (2, 2), (4, 2)):
+        out = roi_align_3d(features, boxes, batch_index, 0.25, P, samples=n)
+        assert out.shape == (9, 3, P, P, P)
+        torch.testing.assert_close(out, slow_roi_align(features, boxes, batch_index, 0.25, P, n))
+    assert (out[8] == 0).all()  # a RoI outside the map reads zeros
+
+
+def test_roi_align_is_roi_pool_on_whole_cells_and_follows_edges_below_a_cell():
+    gen = torch.Generator().manual_seed(4)
+    features = torch.randn(1, 2, 8, 8, 8, generator=gen)
+    boxes = torch.tensor([[0.0, 0, 0, 16, 16, 16]])  # the whole map at stride 2: bins of 2 x 2 x 2 cells
+    batch = torch.zeros(1, dtype=torch.long)
+    # two samples per axis land on the bins' cell centres, so their max is the max over the cells
+    torch.testing.assert_close(roi_align_3d(features, boxes, batch, 0.5, 4, samples=2),
+                               roi_pool_3d(features, boxes, batch, 0.5, 4))
+    nudged = boxes - torch.tensor([0.0, 0, 0, 0.6, 0, 0])  # the far x edge moves 0.3 cells: the same crop
+    assert torch.equal(roi_pool_3d(features, nudged, batch, 0.5, 4), roi_pool_3d(features, boxes, batch, 0.5, 4))
+    assert not torch.allclose(roi_align_3d(features, nudged, batch, 0.5, 4), roi_align_3d(features, boxes, batch, 0.5, 4))
+
+
+def test_roi_align_validates_inputs():
+    f = torch.zeros(1, 2, 4, 4, 4)
+    with pytest.raises(ValueError, match="samples"):
+        roi_align_3d(f, torch.zeros(1, 6), torch.zeros(1, dtype=torch.long), 0.25, samples=0)
+    with pytest.raises(ValueError, match="spatial_scale"):
+        roi_align_3d(f, torch.zeros(1, 6), torch.zeros(1, dtype=torch.long), 0.0)
+    with pytest.raises(ValueError, match="batch_index"):
+        roi_align_3d(f, torch.zeros(1, 6), torch.ones(1, dtype=torch.long), 0.25)
 
 
 GT = torch.tensor([[0.0, 0, 0, 10, 10, 10], [20, 20, 20, 30, 30, 30]])
@@ -157,6 +224,42 @@ def test_sample_proposals_fallbacks():
     assert set(custom.labels.tolist()) <= {3, 5, 6}
     with pytest.raises(ValueError, match="gt_labels"):
         sample_proposals(proposals, GT, torch.tensor([3, 9]))
+
+
+def test_jitter_boxes_moves_and_resizes_each_box_within_the_scale():
+    gen = torch.Generator().manual_seed(6)
+    boxes = torch.tensor([[10.0, 10, 10, 13, 18, 16], [0, 0, 0, 20, 12, 10]])
+    copies = jitter_boxes(boxes, 500, 0.2, gen)
+    assert copies.shape == (1000, 6)
+    source = boxes.repeat_interleave(500, 0)
+    size, new_size = source[:, 3:] - source[:, :3], copies[:, 3:] - copies[:, :3]
+    shift = ((copies[:, :3] + copies[:, 3:]) - (source[:, :3] + source[:, 3:])) / 2 / size
+    ratio = new_size / size
+    assert shift.abs().max() <= 0.2 + 1e-6 and shift.abs().max() > 0.19  # uniform over the whole range
+    assert ratio.min() >= math.exp(-0.2) - 1e-6 and ratio.max() <= math.exp(0.2) + 1e-6
+    iou = box_iou(boxes, copies).max(0).values
+    assert 0.6 < (iou >= 0.5).float().mean() < 0.85 and iou.min() > 0.3  # the docstring's figures
+    assert torch.equal(copies, jitter_boxes(boxes, 500, 0.2, torch.Generator().manual_seed(6)))
+    with pytest.raises(ValueError, match="copies"):
+        jitter_boxes(boxes, 0, 0.2)
+
+
+def test_sample_proposals_appends_jittered_ground_truth_with_their_own_targets():
+    proposals = proposal_set()
+    t = sample_proposals(proposals, GT, LABELS, batch_size=64, bg_threshold=(0.0, 0.5), gt_jitter=20,
+                         generator=torch.Generator().manual_seed(1))
+    jittered = t.indices >= len(proposals) + len(GT)
+    assert jittered.any() and (t.indices < len(proposals) + len(GT) * 21).all()
+    fg = t.labels < 8
+    assert (jittered & fg).any() and (jittered & ~fg).any()  # jittered copies on both sides of IoU 0.5
+    torch.testing.assert_close(t.ious, box_iou(t.boxes, GT).max(1).values)
+    moved = jittered & fg
+    assert (t.box_targets[moved] != 0).any(dim=1).all()  # unlike the ground-truth boxes themselves
+    torch.testing.assert_close(decode_boxes(t.box_targets[fg], t.boxes[fg]), GT[t.matched_gt[fg]], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="gt_jitter"):
+        sample_proposals(proposals, GT, LABELS, gt_jitter=-1)
+    with pytest.raises(ValueError, match="jitter_scale"):
+        sample_proposals(proposals, GT, LABELS, gt_jitter=2, jitter_scale=-0.1)
 
 
 def test_box_classifier_shapes_and_layers():
@@ -323,3 +426,25 @@ def test_pooled_features_train_the_classifier_end_to_end():
         boxes, labels, _ = decode_detections(*head(pooled), proposals, (32, 32, 32))
     assert sorted(labels.tolist()) == [0, 1]
     assert (box_iou(boxes, gt).max(1).values > 0.9).all()  # refined beyond the proposals' 0.85
+
+
+def test_roi_head_gives_added_boxes_their_level_and_pools_them_with_align():
+    torch.manual_seed(1)
+    features = [torch.randn(1, 4, 8, 8, 8), torch.randn(1, 4, 8, 8, 8)]
+    proposals = torch.stack([shifted(GT[0], 1.0), shifted(GT[1], -1.0), torch.tensor([12.0, 0, 16, 20, 8, 24])])
+    props = Proposals(proposals, torch.ones(3), torch.tensor([1, 0, 1]))
+    wide = lambda b: ((b[:, 3] - b[:, 0]) > 10).long()  # noqa: E731 - level 1 for boxes wider than 10 voxels
+    head = RoIHead(4, 8, spatial_scales=[0.25, 0.25], level_to_map=(0, 1), pooled_size=2, hidden=(16,),
+                   batch_size=32, bg_threshold=(0.0, 0.5), level_of_boxes=wide, align=True, gt_jitter=6)
+    targets, batch_index, levels = head.sample([props], [GT], [LABELS], generator=torch.Generator().manual_seed(2))
+    added = targets.indices >= len(proposals)
+    assert added.any() and (~added).any() and (targets.indices >= len(proposals) + len(GT)).any()
+    assert torch.equal(levels[~added], props.levels[targets.indices[~added]])
+    assert torch.equal(levels[added], wide(targets.boxes[added]))
+    assert set(levels[added].tolist()) == {0, 1}  # the jittered copies fall on both sides of the rule
+    losses = head.losses(features, [props], [GT], [LABELS], generator=torch.Generator().manual_seed(2))
+    pooled = torch.cat([roi_align_3d(features[int(l)], targets.boxes[r:r + 1], torch.zeros(1, dtype=torch.long), 0.25, 2)
+                        for r, l in enumerate(levels)])
+    expected = classifier_losses(*head.classifier(pooled), targets)
+    for k in expected:
+        torch.testing.assert_close(losses[k], expected[k])

@@ -213,6 +213,18 @@ def test_model_fits_one_chunk_and_predicts(scans):
         assert not outside.any()
 
 
+def test_roi_align_and_jittered_rois_reach_the_roi_head_and_its_gradient_the_backbone(scans):
+    assert not geo_model(scans).roi_head.pooler.align and geo_model(scans).roi_head.sampling["gt_jitter"] == 0
+    model = geo_model(scans, roi_align=True, cls_gt_jitter=4)
+    assert model.roi_head.pooler.align and model.roi_head.sampling["gt_jitter"] == 4
+    sample = detection_sample(make_chunk(scans[0], (0, 0, 0), (20, 20, 28), max_frames=0))
+    losses = model.losses(sample, "classifier", generator=torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(v) for v in losses.values())
+    (losses["loss_cls"] + losses["loss_box"]).backward()  # the classifier's losses alone
+    last = model.backbone.level2[0]
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in last.parameters())
+
+
 def test_the_channels_last_layout_changes_no_loss_and_no_gradient(scans):
     model = geo_model(scans)
     twin = geo_model(scans)

@@ -10,6 +10,8 @@ from .roi import (
     ProposalTargets,
     classifier_losses,
     decode_detections,
+    jitter_boxes,
+    roi_align_3d,
     roi_pool_3d,
     sample_proposals,
 )
@@ -33,6 +35,8 @@ __all__ = [
     "ProposalTargets",
     "classifier_losses",
     "decode_detections",
+    "jitter_boxes",
+    "roi_align_3d",
     "roi_pool_3d",
     "sample_proposals",
     "Proposals",

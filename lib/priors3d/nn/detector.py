@@ -62,6 +62,8 @@ class DetectorConfig(JsonConfig):
     cls_fg_threshold: float = 0.5
     cls_bg_threshold: tuple = (0.0, 0.5)
     classifier_delta_weights: tuple = (10.0, 10.0, 10.0, 5.0, 5.0, 5.0)
+    cls_gt_jitter: int = 0  # sample_proposals' gt_jitter: jittered ground-truth RoIs (docs/3d-sis.md section 7)
+    roi_align: bool = False  # roi_align_3d instead of roi_pool_3d (docs/3d-sis.md section 7)
     detection_nms: float = 0.3
     score_threshold: float = 0.05
     depth_tolerance: float | None = None
@@ -144,4 +146,5 @@ class ColorDetector(nn.Module):
             in_channels, cfg.num_classes, spatial_scales=[1.0 / stride] * 2, level_to_map=tuple(level_to_map),
             pooled_size=4, hidden=tuple(cfg.classifier_hidden), box_coder=BoxCoder(cfg.classifier_delta_weights),
             batch_size=cfg.cls_batch, fg_threshold=cfg.cls_fg_threshold, bg_threshold=tuple(cfg.cls_bg_threshold),
-            score_threshold=cfg.score_threshold, nms=cfg.detection_nms, level_of_boxes=rpn.anchor_generator.assign_level)
+            score_threshold=cfg.score_threshold, nms=cfg.detection_nms, level_of_boxes=rpn.anchor_generator.assign_level,
+            align=cfg.roi_align, gt_jitter=cfg.cls_gt_jitter)

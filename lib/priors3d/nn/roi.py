@@ -5,9 +5,11 @@ Small single-purpose pieces, composed by :class:`RoIHead`:
 - :func:`sample_proposals` labels proposals against the ground truth with a
   :class:`~priors3d.nn.matching.Matcher` and draws the classifier's mini-batch, with
   :class:`~priors3d.geometry.boxes.BoxCoder` targets;
-- :func:`roi_pool_3d` max-pools each RoI's crop of one feature map to P x P x P cells, and
-  :class:`MultiLevelRoIPool` pools each RoI from the map of its anchor level (3D-SIS pools every RoI from
-  its last map; RevealNet pools small anchors' RoIs from F2 and large ones' from F3);
+- :func:`roi_pool_3d` max-pools each RoI's crop of one feature map to P x P x P cells (Section 3.5.3), and
+  :func:`roi_align_3d` max-pools trilinear samples at the RoI's own, unrounded bin positions instead
+  (Mask R-CNN's RoIAlign in 3D, an option: ``docs/3d-sis.md`` section 7); :class:`MultiLevelRoIPool` pools
+  each RoI from the map of its anchor level (3D-SIS pools every RoI from its last map; RevealNet pools small
+  anchors' RoIs from F2 and large ones' from F3);
 - :class:`BoxClassifier` scores classes and regresses class-specific Eq. 3.1 deltas;
 - :func:`classifier_losses` and :func:`decode_detections` train it and read it out.
 
@@ -33,6 +35,8 @@ from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, random_subset
 
 __all__ = [
     "roi_pool_3d",
+    "roi_align_3d",
+    "jitter_boxes",
     "MultiLevelRoIPool",
     "ProposalTargets",
     "sample_proposals",
@@ -47,6 +51,25 @@ def _check_boxes(boxes, name: str) -> torch.Tensor:
     if not isinstance(boxes, torch.Tensor) or boxes.ndim != 2 or boxes.shape[1] != 6:
         raise ValueError(f"{name} must be a (N, 6) tensor, got {getattr(boxes, 'shape', type(boxes).__name__)}")
     return boxes
+
+
+def _check_pool_inputs(features, boxes, batch_index, spatial_scale, output_size) -> list[int]:
+    """Validate the arguments of :func:`roi_pool_3d` / :func:`roi_align_3d`; returns the batch index as a list."""
+    if not isinstance(features, torch.Tensor) or features.ndim != 5:
+        raise ValueError(f"features must be a (B, C, x, y, z) tensor, got {getattr(features, 'shape', None)}")
+    _check_boxes(boxes, "boxes")
+    if not isinstance(batch_index, torch.Tensor) or batch_index.shape != (boxes.shape[0],) or batch_index.is_floating_point():
+        raise ValueError(
+            f"batch_index must be an integer tensor of shape ({boxes.shape[0]},), got {getattr(batch_index, 'shape', None)}"
+        )
+    if not (math.isfinite(spatial_scale) and spatial_scale > 0):
+        raise ValueError(f"spatial_scale={spatial_scale!r} must be positive")
+    if int(output_size) != output_size or output_size < 1:
+        raise ValueError(f"output_size={output_size!r} must be a positive integer")
+    batch_list = batch_index.tolist()
+    if any(not 0 <= b < features.shape[0] for b in batch_list):
+        raise ValueError(f"batch_index values must lie in [0, {features.shape[0]}), got {sorted(set(batch_list))}")
+    return batch_list
 
 
 def roi_pool_3d(
@@ -70,21 +93,8 @@ def roi_pool_3d(
     to 0. (The reference clips each bin rather than the crop; the two agree for RoIs inside the
     map, which clipped RPN proposals are whenever the volume is a multiple of the stride.)
     """
-    if not isinstance(features, torch.Tensor) or features.ndim != 5:
-        raise ValueError(f"features must be a (B, C, x, y, z) tensor, got {getattr(features, 'shape', None)}")
-    _check_boxes(boxes, "boxes")
-    if not isinstance(batch_index, torch.Tensor) or batch_index.shape != (boxes.shape[0],) or batch_index.is_floating_point():
-        raise ValueError(
-            f"batch_index must be an integer tensor of shape ({boxes.shape[0]},), got {getattr(batch_index, 'shape', None)}"
-        )
-    if not (math.isfinite(spatial_scale) and spatial_scale > 0):
-        raise ValueError(f"spatial_scale={spatial_scale!r} must be positive")
-    if int(output_size) != output_size or output_size < 1:
-        raise ValueError(f"output_size={output_size!r} must be a positive integer")
-    num_scans, _, *dims = features.shape
-    batch_list = batch_index.tolist()
-    if any(not 0 <= b < num_scans for b in batch_list):
-        raise ValueError(f"batch_index values must lie in [0, {num_scans}), got {sorted(set(batch_list))}")
+    batch_list = _check_pool_inputs(features, boxes, batch_index, spatial_scale, output_size)
+    dims = features.shape[2:]
     crops = []
     for r, (box, b) in enumerate(zip(boxes.detach().cpu().tolist(), batch_list)):
         window = []
@@ -95,6 +105,45 @@ def roi_pool_3d(
         if all(hi > lo for lo, hi in window):
             crops.append((r, b, window))
     return _RoIMaxPool.apply(features, crops, boxes.shape[0], int(output_size))
+
+
+def roi_align_3d(
+    features: torch.Tensor, boxes: torch.Tensor, batch_index: torch.Tensor, spatial_scale: float, output_size: int = 4,
+    samples: int = 2,
+) -> torch.Tensor:
+    """RoIAlign in 3D: the P x P x P bins of each RoI, each the max over ``samples``^3 trilinear samples.
+
+    Args and result as :func:`roi_pool_3d`, plus ``samples`` points per bin and axis (2). The bins split the
+    RoI's own extent in feature cells (``box * spatial_scale``, not rounded to cells); point q of bin p lies at
+    ``lo + (hi - lo) * (p + (q + 0.5) / samples) / P`` on each axis. A cell's value sits at its centre, and
+    the map is 0 outside (``grid_sample``, ``align_corners=False``, zero padding). So a box edge that moves by
+    less than a cell changes the pooled features, which :func:`roi_pool_3d`'s whole-cell crops cannot show.
+    Differentiable w.r.t. ``features``.
+    """
+    _check_pool_inputs(features, boxes, batch_index, spatial_scale, output_size)
+    size, n = int(output_size), check_int("samples", samples, 1)
+    channels, dims = features.shape[1], features.shape[2:]
+    out = features.new_zeros((boxes.shape[0], channels) + (size,) * 3)
+    if boxes.shape[0] == 0:
+        return out
+    steps = (torch.arange(size * n, dtype=features.dtype, device=features.device) + 0.5) / (size * n)  # (P n,)
+    scaled = boxes.to(features.dtype) * spatial_scale
+    lo, hi = scaled[:, :3], scaled[:, 3:]
+    coords = lo[:, :, None] + (hi - lo)[:, :, None] * steps  # (R, 3, P n) in cells
+    dim = torch.tensor(dims, dtype=features.dtype, device=features.device)
+    norm = 2.0 * coords / dim[None, :, None] - 1.0  # grid_sample's align_corners=False units
+    m = size * n
+    for b in batch_index.unique().tolist():
+        rows = torch.nonzero(batch_index == b).flatten()
+        g = norm[rows]
+        gx = g[:, 0, :, None, None].expand(-1, m, m, m)
+        gy = g[:, 1, None, :, None].expand(-1, m, m, m)
+        gz = g[:, 2, None, None, :].expand(-1, m, m, m)
+        grid = torch.stack([gz, gy, gx], dim=-1).reshape(1, len(rows) * m, m, m, 3)  # grid_sample wants (W, H, D)
+        sampled = F.grid_sample(features[b:b + 1], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = sampled.reshape(channels, len(rows), m, m, m).transpose(0, 1)
+        out[rows] = F.max_pool3d(sampled, n).to(out.dtype)
+    return out
 
 
 class _RoIMaxPool(torch.autograd.Function):
@@ -141,8 +190,9 @@ class ProposalTargets:
         box_targets: (S, 6) the box coder's targets (Eq. 3.1 deltas times its weights) of the matched box
             relative to the RoI; zeros for background.
         ious: (S,) best IoU of each RoI with the ground truth.
-        indices: (S,) int64 index of each RoI among the candidates ``cat([proposals, gt_boxes])``
-            (gt appended only when ``add_gt``), to gather other per-candidate data such as levels.
+        indices: (S,) int64 index of each RoI among the candidates ``cat([proposals, gt_boxes, jittered])``
+            (gt appended only when ``add_gt``, jittered copies only with ``gt_jitter``), to gather other
+            per-candidate data such as levels.
     """
 
     boxes: torch.Tensor
@@ -161,6 +211,23 @@ class ProposalTargets:
         return ProposalTargets(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(ProposalTargets)})
 
 
+def jitter_boxes(boxes: torch.Tensor, copies: int, scale: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``copies`` randomly moved and resized copies of each box: (G, 6) -> (G * copies, 6), box by box.
+
+    On each axis the centre moves by ``u * size`` and the size is multiplied by ``exp(v)``, u and v uniform in
+    [-scale, scale], drawn in float64 from ``generator``. With scale 0.2 about 72 % of the copies keep IoU >= 0.5
+    with their box and none falls below 0.3.
+    """
+    check_int("copies", copies, 1)
+    g = len(boxes)
+    noise = (torch.rand((g, copies, 6), generator=generator, dtype=torch.float64) * 2 - 1) * scale
+    noise = noise.to(boxes)
+    centre, size = (boxes[:, None, :3] + boxes[:, None, 3:]) / 2, (boxes[:, None, 3:] - boxes[:, None, :3])
+    centre = centre + noise[..., :3] * size
+    size = size * torch.exp(noise[..., 3:])
+    return torch.cat([centre - size / 2, centre + size / 2], dim=-1).reshape(g * copies, 6)
+
+
 def sample_proposals(
     proposals: torch.Tensor,
     gt_boxes: torch.Tensor,
@@ -174,6 +241,8 @@ def sample_proposals(
     *,
     num_classes: int = NUM_THINGS,
     box_coder: BoxCoder | None = None,
+    gt_jitter: int = 0,
+    jitter_scale: float = 0.2,
 ) -> ProposalTargets:
     """Label proposals and draw the classifier's mini-batch (Section 3.6: 16 per scan; reference 1.8).
 
@@ -187,6 +256,11 @@ def sample_proposals(
         add_gt: append the ground-truth boxes to the candidates (the reference's USE_GT).
         generator: CPU ``torch.Generator`` (None: torch's global RNG). num_classes: K (background = K).
         box_coder: encodes the box targets (None: plain Eq. 3.1 deltas).
+        gt_jitter, jitter_scale: append ``gt_jitter`` copies of each ground-truth box moved and resized by
+            :func:`jitter_boxes` (0: none, the reference). Every object, a thin one too, then has candidates at
+            IoU around 0.5 on both sides, so the class's box regression and its IoU ranking see examples
+            where the proposals alone would give almost only the ground-truth box itself (``docs/3d-sis.md``
+            section 7).
 
     The labels come from ``Matcher([lo, hi, fg_threshold], [IGNORE, NEGATIVE, IGNORE, POSITIVE])``.
     Foreground is drawn without replacement, background fills the rest, with replacement when too
@@ -203,6 +277,9 @@ def sample_proposals(
     if gt_labels.numel() and not bool(((gt_labels >= 0) & (gt_labels < num_classes)).all()):
         raise ValueError(f"gt_labels must be thing indices in [0, {num_classes}), got {gt_labels.tolist()}")
     check_int("batch_size", batch_size, 1)
+    check_int("gt_jitter", gt_jitter, 0)
+    if not (math.isfinite(jitter_scale) and jitter_scale >= 0):
+        raise ValueError(f"jitter_scale={jitter_scale!r} must be a number >= 0")
     if not 0.0 <= fg_fraction <= 1.0:
         raise ValueError(f"fg_fraction={fg_fraction!r} must lie in [0, 1]")
     lo, hi = bg_threshold
@@ -214,6 +291,8 @@ def sample_proposals(
     gt_boxes = gt_boxes.to(proposals)
     gt_labels = gt_labels.to(device=proposals.device, dtype=torch.long)
     candidates = torch.cat([proposals, gt_boxes]) if add_gt else proposals
+    if gt_jitter and len(gt_boxes):
+        candidates = torch.cat([candidates, jitter_boxes(gt_boxes, gt_jitter, jitter_scale, generator)])
     best_iou, best_gt = Matcher.best(box_iou(gt_boxes, candidates))
     labels = Matcher([lo, hi, fg_threshold], [IGNORE, NEGATIVE, IGNORE, POSITIVE]).label(best_iou)
     fg = torch.nonzero(labels == POSITIVE).flatten()
@@ -374,20 +453,24 @@ def decode_detections(
 
 
 class MultiLevelRoIPool(nn.Module):
-    """:func:`roi_pool_3d` over several feature maps: each RoI is pooled from the map of its level.
+    """:func:`roi_pool_3d` (or :func:`roi_align_3d`) over several feature maps: each RoI is pooled from the map
+    of its level.
 
     Args:
         spatial_scales: feature cells per input voxel of each feature map (1 / stride).
         level_to_map: for each anchor level, the index of the feature map its RoIs pool from; 3D-SIS
             pools both levels from its last map (``(1, 1)``), RevealNet small from F2 and large from F3.
         output_size: P, cells per axis.
+        align: pool with :func:`roi_align_3d` instead of :func:`roi_pool_3d` (False, the dissertation's).
 
     forward: features (one (B, C, x_m, y_m, z_m) tensor per map, one C), boxes (R, 6) input voxels,
     batch_index (R,) int64, levels (R,) int64 anchor level -> (R, C, P, P, P), RoIs in input order.
     """
 
-    def __init__(self, spatial_scales: Sequence[float], level_to_map: Sequence[int], output_size: int = 4):
+    def __init__(self, spatial_scales: Sequence[float], level_to_map: Sequence[int], output_size: int = 4,
+                 align: bool = False):
         super().__init__()
+        self.align = bool(align)
         self.spatial_scales = [float(v) for v in spatial_scales]
         self.level_to_map = [int(m) for m in level_to_map]
         if any(not (math.isfinite(v) and v > 0) for v in self.spatial_scales):
@@ -411,8 +494,9 @@ class MultiLevelRoIPool(nn.Module):
         out = features[0].new_zeros((boxes.shape[0], features[0].shape[1]) + (self.output_size,) * 3)
         for m in maps.unique().tolist():
             rows = torch.nonzero(maps == m).flatten()
-            out[rows] = roi_pool_3d(features[m], boxes[rows], batch_index[rows], self.spatial_scales[m],
-                                    self.output_size).to(out.dtype)  # one dtype under autocast
+            pool = roi_align_3d if self.align else roi_pool_3d
+            out[rows] = pool(features[m], boxes[rows], batch_index[rows], self.spatial_scales[m],
+                             self.output_size).to(out.dtype)  # one dtype under autocast
         return out
 
 
@@ -426,34 +510,41 @@ class RoIHead(nn.Module):
         hidden: widths of the :class:`BoxClassifier`'s hidden layers.
         box_coder: the classifier's :class:`~priors3d.geometry.boxes.BoxCoder` (its weights scale the
             box targets in training and the deltas when decoding).
-        batch_size, fg_fraction, fg_threshold, bg_threshold, add_gt: :func:`sample_proposals` per scan.
+        batch_size, fg_fraction, fg_threshold, bg_threshold, add_gt, gt_jitter: :func:`sample_proposals` per
+            scan.
         score_threshold, nms: :func:`decode_detections` (per-class NMS of the final detections).
-        level_of_boxes: callable (N, 6) boxes -> (N,) anchor level, for ground-truth boxes appended to the
-            candidates (e.g. :meth:`~priors3d.nn.anchors.AnchorGenerator.assign_level`); None gives them level 0.
+        level_of_boxes: callable (N, 6) boxes -> (N,) anchor level, for ground-truth boxes (and their jittered
+            copies) appended to the candidates (e.g. :meth:`~priors3d.nn.anchors.AnchorGenerator.assign_level`);
+            None gives them level 0.
+        align: the :class:`MultiLevelRoIPool` pools with :func:`roi_align_3d`.
     """
 
     def __init__(self, in_channels: int, num_classes: int, *, spatial_scales: Sequence[float],
                  level_to_map: Sequence[int], pooled_size: int = 4, hidden: Sequence[int] = (256, 256, 128),
                  box_coder: BoxCoder | None = None, batch_size: int = 16, fg_fraction: float = 0.5,
                  fg_threshold: float = 0.5, bg_threshold: tuple[float, float] = (0.0, 0.2), add_gt: bool = True,
-                 score_threshold: float = 0.05, nms: float | None = None, level_of_boxes=None):
+                 score_threshold: float = 0.05, nms: float | None = None, level_of_boxes=None, align: bool = False,
+                 gt_jitter: int = 0):
         super().__init__()
-        self.pooler = MultiLevelRoIPool(spatial_scales, level_to_map, pooled_size)
+        self.pooler = MultiLevelRoIPool(spatial_scales, level_to_map, pooled_size, align)
         self.classifier = BoxClassifier(in_channels, pooled_size, num_classes=num_classes, hidden=hidden)
         self.box_coder = box_coder or BoxCoder()
         self.num_classes = int(num_classes)
         self.sampling = dict(batch_size=batch_size, fg_fraction=fg_fraction, fg_threshold=fg_threshold,
-                             bg_threshold=tuple(bg_threshold), add_gt=add_gt)
+                             bg_threshold=tuple(bg_threshold), add_gt=add_gt, gt_jitter=int(gt_jitter))
         self.score_threshold, self.nms = float(score_threshold), nms
         self.level_of_boxes = level_of_boxes
 
-    def _candidate_levels(self, proposals, gt_boxes: torch.Tensor) -> torch.Tensor:
-        """(P + G,) levels of ``cat([proposal boxes, gt_boxes])``."""
-        if self.level_of_boxes is None or len(gt_boxes) == 0:
-            gt_levels = proposals.levels.new_zeros(len(gt_boxes))
-        else:
-            gt_levels = torch.as_tensor(self.level_of_boxes(gt_boxes), dtype=torch.long, device=proposals.levels.device)
-        return torch.cat([proposals.levels, gt_levels])
+    def _levels(self, proposals, targets: ProposalTargets) -> torch.Tensor:
+        """(S,) anchor level of each sampled RoI: its proposal's level; for the added boxes (the ground truth and
+        its jittered copies, whose candidate index is >= P) :attr:`level_of_boxes` of the box, or 0 without it."""
+        added = targets.indices >= len(proposals)
+        levels = targets.indices.new_zeros(len(targets))
+        levels[~added] = proposals.levels[targets.indices[~added]]
+        if self.level_of_boxes is not None and bool(added.any()):
+            levels[added] = torch.as_tensor(self.level_of_boxes(targets.boxes[added]), dtype=torch.long,
+                                            device=levels.device)
+        return levels
 
     def sample(self, proposals: Sequence, gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tensor],
                generator: torch.Generator | None = None) -> tuple[ProposalTargets, torch.Tensor, torch.Tensor]:
@@ -464,9 +555,7 @@ class RoIHead(nn.Module):
                                  box_coder=self.box_coder, **self.sampling)
             targets.append(t)
             batch_index.append(torch.full((len(t),), b, dtype=torch.long))
-            candidate_levels = (self._candidate_levels(props, boxes.to(props.boxes)) if self.sampling["add_gt"]
-                                else props.levels)
-            levels.append(candidate_levels[t.indices])
+            levels.append(self._levels(props, t))
         return ProposalTargets.cat(targets), torch.cat(batch_index), torch.cat(levels)
 
     def losses(self, features: Sequence[torch.Tensor], proposals: Sequence, gt_boxes: Sequence[torch.Tensor],
