@@ -492,9 +492,9 @@ class MultiLevelRoIPool(nn.Module):
             raise ValueError(f"levels must lie in [0, {len(self.level_to_map)}), got {sorted(set(levels.tolist()))}")
         maps = torch.tensor(self.level_to_map, dtype=torch.long, device=levels.device)[levels]
         out = features[0].new_zeros((boxes.shape[0], features[0].shape[1]) + (self.output_size,) * 3)
+        pool = roi_align_3d if self.align else roi_pool_3d
         for m in maps.unique().tolist():
             rows = torch.nonzero(maps == m).flatten()
-            pool = roi_align_3d if self.align else roi_pool_3d
             out[rows] = pool(features[m], boxes[rows], batch_index[rows], self.spatial_scales[m],
                              self.output_size).to(out.dtype)  # one dtype under autocast
         return out
