@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..classes import NUM_THINGS
-from ..geometry.boxes import BoxCoder, box_iou, clip_boxes, nms_3d
+from ..geometry.boxes import BoxCoder, box_centers_sizes, box_iou, boxes_from_centers_sizes, clip_boxes, nms_3d
 from ..validation import check_int
 from .matching import IGNORE, NEGATIVE, POSITIVE, Matcher, random_subset
 
@@ -221,11 +221,9 @@ def jitter_boxes(boxes: torch.Tensor, copies: int, scale: float, generator: torc
     check_int("copies", copies, 1)
     g = len(boxes)
     noise = (torch.rand((g, copies, 6), generator=generator, dtype=torch.float64) * 2 - 1) * scale
-    noise = noise.to(boxes)
-    centre, size = (boxes[:, None, :3] + boxes[:, None, 3:]) / 2, (boxes[:, None, 3:] - boxes[:, None, :3])
-    centre = centre + noise[..., :3] * size
-    size = size * torch.exp(noise[..., 3:])
-    return torch.cat([centre - size / 2, centre + size / 2], dim=-1).reshape(g * copies, 6)
+    noise = noise.to(boxes).reshape(g * copies, 6)
+    centre, size = (t.repeat_interleave(copies, dim=0) for t in box_centers_sizes(boxes))
+    return boxes_from_centers_sizes(centre + noise[:, :3] * size, size * torch.exp(noise[:, 3:]))
 
 
 def sample_proposals(
