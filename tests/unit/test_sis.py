@@ -15,6 +15,7 @@ from priors3d.eval.detection import MASK_THRESHOLDS, choose_mask_threshold, pred
 from priors3d.geometry.boxes import boxes_voxels_to_metres
 from priors3d.models.sis import SIS3D, STAGES, Detections, SISConfig, anchors_from_boxes
 from priors3d.nn.blocks import BatchNorm3d, stack_channels_last
+from priors3d.nn.detector import DetectorConfig
 from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets, merge_windows
 from priors3d.train import sis as sis_train
 from priors3d.train.checkpoint import load_checkpoint
@@ -214,9 +215,13 @@ def test_model_fits_one_chunk_and_predicts(scans):
 
 
 def test_roi_align_and_jittered_rois_reach_the_roi_head_and_its_gradient_the_backbone(scans):
-    assert not geo_model(scans).roi_head.pooler.align and geo_model(scans).roi_head.sampling["gt_jitter"] == 0
-    model = geo_model(scans, roi_align=True, cls_gt_jitter=4)
-    assert model.roi_head.pooler.align and model.roi_head.sampling["gt_jitter"] == 4
+    # 3D-SIS's defaults turn the three detection options on; the shared detector's (RevealNet's) keep them off
+    assert (SISConfig.roi_align, SISConfig.cls_gt_jitter, SISConfig.rpn_pre_nms_peaks) == (True, 4, True)
+    assert (DetectorConfig.roi_align, DetectorConfig.cls_gt_jitter, DetectorConfig.rpn_pre_nms_peaks) == (False, 0, False)
+    off = geo_model(scans, roi_align=False, cls_gt_jitter=0, rpn_pre_nms_peaks=False)
+    assert not off.roi_head.pooler.align and off.roi_head.sampling["gt_jitter"] == 0 and not off.rpn.pre_nms_peaks
+    model = geo_model(scans)
+    assert model.roi_head.pooler.align and model.roi_head.sampling["gt_jitter"] == 4 and model.rpn.pre_nms_peaks
     sample = detection_sample(make_chunk(scans[0], (0, 0, 0), (20, 20, 28), max_frames=0))
     losses = model.losses(sample, "classifier", generator=torch.Generator().manual_seed(0))
     assert all(torch.isfinite(v) for v in losses.values())

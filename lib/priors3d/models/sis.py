@@ -20,7 +20,9 @@ Every setting is a field of :class:`SISConfig`. The reductions against Table 3.8
 narrower layers, BatchNorm) and the measured decisions behind the settings that differ from the
 dissertation (anchors drawn per box, 64 RoIs per scan, classifier background IoU [0, 0.5), scaled box
 deltas, test-time NMS, mask loss weight, observed-surface boxes) are recorded, with their measurements, in
-``docs/3d-sis.md``.
+``docs/3d-sis.md``. Three detection options differ from :class:`DetectorConfig`'s defaults, which
+RevealNet keeps: proposals pre-selected at local score peaks, RoIAlign instead of RoI max pooling, and
+four jittered copies of each ground-truth box among the classifier's RoIs (``docs/3d-sis.md`` section 7).
 """
 
 from __future__ import annotations
@@ -65,6 +67,11 @@ class SISConfig(DetectorConfig):
     mask_iou: float = 0.5
     mask_threshold: float = 0.5
     mask_pos_weight: float = 3.0
+    # detection options that 3D-SIS adopts and RevealNet does not yet: measured with two seeds on every
+    # variant in docs/3d-sis.md section 7 (detection mAP@0.5 +2.7 to +11.8, masks +1.1 to +16.1)
+    rpn_pre_nms_peaks: bool = True
+    roi_align: bool = True
+    cls_gt_jitter: int = 4
 
 
 class SISBackbone(nn.Module):
