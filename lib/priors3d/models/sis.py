@@ -68,7 +68,7 @@ class SISConfig(DetectorConfig):
     mask_threshold: float = 0.5
     mask_pos_weight: float = 3.0
     # detection options that 3D-SIS adopts and RevealNet does not yet: measured with two seeds on every
-    # variant in docs/3d-sis.md section 7 (detection mAP@0.5 +2.7 to +11.8, masks +1.1 to +16.1)
+    # variant in docs/3d-sis.md section 7 (detection mAP@0.5 +2.7 to +11.7, masks +1.1 to +16.1)
     rpn_pre_nms_peaks: bool = True
     roi_align: bool = True
     cls_gt_jitter: int = 4
