@@ -6,8 +6,9 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
-from priors3d.geometry.boxes import box_iou, encode_boxes
+from priors3d.geometry.boxes import box_iou, clip_boxes, encode_boxes, nms_3d
 from priors3d.nn.matching import IGNORE, NEGATIVE, POSITIVE
 from priors3d.nn import (
     AnchorGenerator,
@@ -16,6 +17,7 @@ from priors3d.nn import (
     RPNHead,
     anchor_coverage,
     kmeans_anchor_sizes,
+    neighbourhood_max,
     sample_labels,
     shape_iou,
     split_anchor_sizes,
@@ -229,6 +231,38 @@ def all_anchors(rpn):
     return torch.cat([rpn.anchor_generator.anchors(level, (6, 6, 6)) for level in range(2)])
 
 
+def test_intersecting_anchors_are_exactly_those_with_positive_iou():
+    gen = AnchorGenerator(SIZES, stride=4)
+    g = torch.Generator().manual_seed(4)
+    lo = torch.rand(5, 3, generator=g) * 30 - 3  # some boxes reach past the volume
+    boxes = torch.cat([lo, lo + 0.5 + torch.rand(5, 3, generator=g) * 6], 1)
+    for level, cells in ((0, (6, 5, 4)), (1, (3, 6, 1))):
+        anchors = gen.anchors(level, cells)
+        mask = gen.intersecting(level, cells, boxes)
+        assert mask.shape == (len(anchors),) and 0 < int(mask.sum()) < len(anchors)
+        assert torch.equal(mask, (box_iou(boxes, anchors) > 0).any(dim=0))
+        assert not gen.intersecting(level, cells, torch.zeros(0, 6)).any()
+    with pytest.raises(ValueError, match="boxes"):
+        gen.intersecting(0, (2, 2, 2), torch.zeros(3, 5))
+
+
+@pytest.mark.parametrize("allow_border", [True, False])
+def test_anchor_labels_on_the_overlapping_anchors_equal_those_of_the_whole_iou(allow_border):
+    rpn = make_rpn(allow_border=allow_border)
+    anchors, grids = all_anchors(rpn), [(6, 6, 6), (6, 6, 6)]
+    g = torch.Generator().manual_seed(5)
+    for count in (0, 1, 4):
+        inside = torch.nonzero((anchors[:, :3] >= 0).all(1) & (anchors[:, 3:] <= 24).all(1)).flatten()
+        picked = anchors[inside[torch.randint(len(inside), (count,), generator=g)]]
+        shrink = 0.3 * torch.rand(count, 6, generator=g)
+        gt = torch.cat([picked[:, :3] + shrink[:, :3], picked[:, 3:] - shrink[:, 3:]], 1)  # inside anchors: positives
+        whole, subset = rpn.anchor_labels(anchors, gt, VOLUME), rpn.anchor_labels(anchors, gt, VOLUME, grids)
+        assert torch.equal(whole[0], subset[0]) and torch.equal(whole[1], subset[1])
+        assert count == 0 or (whole[1] == POSITIVE).any()
+    with pytest.raises(ValueError, match="grids"):
+        rpn.anchor_labels(anchors, gt, VOLUME, [(6, 6, 6), (6, 6, 5)])
+
+
 def test_gt_equal_to_an_anchor_is_positive_with_zero_target():
     rpn = make_rpn()
     anchors = all_anchors(rpn)
@@ -364,6 +398,39 @@ def test_peak_candidates_are_the_local_maxima_of_each_anchor_shape():
         proposals = rpn._propose(anchors, levels, logits, deltas, VOLUME, grids)
         assert len(proposals) > 0
         assert all(s in peak_scores for s in proposals.scores.tolist()) == rule
+
+
+@pytest.mark.parametrize("shape", [(6, 5, 4, 3), (1, 4, 6, 2), (5, 1, 1, 1)])
+def test_neighbourhood_max_is_max_pool3d_of_each_trailing_index(shape):
+    values = torch.randint(0, 7, shape, generator=torch.Generator().manual_seed(6)).float()  # many ties
+    pooled = F.max_pool3d(values.permute(3, 0, 1, 2)[None], 3, stride=1, padding=1)[0].permute(1, 2, 3, 0)
+    assert torch.equal(neighbourhood_max(values), pooled)
+
+
+def test_peak_proposals_equal_decoding_every_anchor_and_filtering_after():
+    # the rule as first written: decode and clip every anchor, keep the non-empty peaks, then the top and NMS
+    rpn = make_rpn(pre_nms_train=30, post_nms_train=12, pre_nms_peaks=True).train()
+    anchors, grids = all_anchors(rpn), [(6, 6, 6), (6, 6, 6)]
+    g = torch.Generator().manual_seed(7)
+    logits, deltas = torch.randn(len(anchors), 2, generator=g), 0.5 * torch.randn(len(anchors), 6, generator=g)
+    deltas[::5, 3:] = -30.0  # boxes that shrink to nothing: empty after clipping, so they never propose
+    levels = (torch.arange(len(anchors)) >= 432).long()
+    proposals = rpn._propose(anchors, levels, logits, deltas, VOLUME, grids)
+    boxes, scores = clip_boxes(rpn.box_coder.decode(deltas, anchors), VOLUME), logits.softmax(dim=1)[:, 1]
+    valid = torch.nonzero(((boxes[:, 3:] - boxes[:, :3]) > 0).all(dim=1) & rpn._peaks(scores, grids)).flatten()
+    top = valid[scores[valid].topk(30).indices]
+    keep = top[nms_3d(boxes[top], scores[top], rpn.nms_threshold[True], 12)]
+    assert len(valid) > 30 and len(keep) == 12 and torch.equal(proposals.boxes, boxes[keep])
+    assert torch.equal(proposals.scores, scores[keep]) and torch.equal(proposals.levels, levels[keep])
+
+
+def test_rpn_without_proposals_gives_the_same_losses():
+    rpn = make_rpn().train()
+    gt = [torch.tensor([[2.0, 2, 2, 10, 10, 10]])]
+    proposals, losses = rpn(features(3), VOLUME, gt, torch.Generator().manual_seed(0))
+    none, same = rpn(features(3), VOLUME, gt, torch.Generator().manual_seed(0), propose=False)
+    assert len(proposals) == 1 and none == []
+    assert all(torch.equal(losses[k], same[k]) for k in losses)
 
 
 def test_rpn_state_dict_carries_anchor_sizes_and_validates_inputs():

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from priors3d.geometry import VoxelGrid
+from priors3d.geometry import boxes as boxes_module
 from priors3d.geometry.boxes import (
     DELTA_LOG_SIZE_CLAMP,
     box_centers_sizes,
@@ -116,6 +117,23 @@ def test_nms_matches_slow_greedy_reference():
         iou = box_iou(boxes[keep], boxes[keep]) - torch.eye(len(keep))
         assert iou.max() <= thr
     assert 0 < len(nms_3d(boxes, scores, 0.1)) < len(nms_3d(boxes, scores, 0.7)) < 120
+
+
+@pytest.mark.parametrize("block", [1, 7, 256])
+def test_nms_in_blocks_of_rows_keeps_what_the_whole_matrix_keeps(monkeypatch, block):
+    # 120 boxes cross the block boundaries for blocks of 1 and 7 rows; the IoU rows and so the greedy pass
+    # must not depend on where a block starts, nor on max_keep stopping inside a block
+    gen = torch.Generator().manual_seed(3)
+    centres = random_boxes(gen, 30, span=12.0)
+    jittered = centres.repeat(4, 1) + 0.6 * torch.randn(120, 6, generator=gen)
+    boxes = torch.cat([torch.minimum(jittered[:, :3], jittered[:, 3:]), torch.maximum(jittered[:, :3], jittered[:, 3:])], 1)
+    scores = torch.rand(120, generator=gen)
+    monkeypatch.setattr(boxes_module, "NMS_BLOCK", block)
+    for thr in (0.1, 0.5):
+        greedy = slow_nms(boxes, scores, thr)
+        assert nms_3d(boxes, scores, thr).tolist() == greedy
+        for cap in (1, 9, len(greedy)):
+            assert nms_3d(boxes, scores, thr, max_keep=cap).tolist() == greedy[:cap]
 
 
 def test_nms_threshold_is_inclusive_and_max_keep_truncates():

@@ -117,6 +117,10 @@ def clip_boxes(boxes, shape) -> torch.Tensor:
     return torch.minimum(b.clamp(min=0), upper)
 
 
+#: Rows of each block of the IoU matrix in :func:`nms_3d`.
+NMS_BLOCK = 256
+
+
 def nms_3d(boxes, scores, iou_threshold: float, max_keep: int | None = None) -> torch.Tensor:
     """Greedy class-agnostic non-maximum suppression of 3D boxes (Sections 3.5.3 and 3.6).
 
@@ -126,7 +130,9 @@ def nms_3d(boxes, scores, iou_threshold: float, max_keep: int | None = None) -> 
 
     The IoU is :func:`box_iou` (no +1). The 3D-SIS reference NMS uses the pixel-inclusive +1
     convention of old 2D detectors; our coordinates are continuous, so we use one IoU everywhere.
-    The full (N, N) IoU matrix is built, which suits N up to a few thousand.
+    The IoU matrix is built in blocks of :data:`NMS_BLOCK` rows (each block's boxes against the boxes
+    from the block on), only as far as the greedy pass reaches: with ``max_keep`` met early, a fraction
+    of the (N, N) matrix.
     """
     b = _as_boxes(boxes, "boxes")
     s = torch.as_tensor(scores, device=b.device)
@@ -137,17 +143,23 @@ def nms_3d(boxes, scores, iou_threshold: float, max_keep: int | None = None) -> 
     if max_keep is not None and (int(max_keep) != max_keep or max_keep < 0):
         raise ValueError(f"max_keep={max_keep!r} must be a non-negative integer or None")
     order = torch.argsort(s, descending=True, stable=True)
-    limit = b.shape[0] if max_keep is None else min(int(max_keep), b.shape[0])
-    overlaps = (box_iou(b[order], b[order]) > iou_threshold).cpu().numpy()
-    suppressed = np.zeros(b.shape[0], dtype=bool)
+    n = b.shape[0]
+    limit = n if max_keep is None else min(int(max_keep), n)
+    ordered = b[order]
+    suppressed = np.zeros(n, dtype=bool)
     kept: list[int] = []
-    for i in range(b.shape[0]):
+    for start in range(0, n, NMS_BLOCK):
         if len(kept) >= limit:
             break
-        if suppressed[i]:
-            continue
-        kept.append(i)
-        suppressed |= overlaps[i]
+        stop = min(start + NMS_BLOCK, n)
+        overlaps = (box_iou(ordered[start:stop], ordered[start:]) > iou_threshold).cpu().numpy()
+        for i in range(start, stop):
+            if len(kept) >= limit:
+                break
+            if suppressed[i]:
+                continue
+            kept.append(i)
+            suppressed[start:] |= overlaps[i - start]
     return order[torch.as_tensor(kept, dtype=torch.long, device=b.device)]
 
 

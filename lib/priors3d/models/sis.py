@@ -202,7 +202,8 @@ class SIS3D(ColorDetector):
         shape = shapes.pop()
         geometry, color = self.input_volumes(samples)
         features = self.backbone(geometry, color)
-        proposals, losses = self.rpn(features, shape, [s.boxes for s in samples], generator=generator)
+        proposals, losses = self.rpn(features, shape, [s.boxes for s in samples], generator=generator,
+                                     propose=stage != "rpn")
         if stage == "rpn":
             return losses
         losses.update(self.roi_head.losses(features, proposals, [s.boxes for s in samples],

@@ -15,7 +15,7 @@ from .roi import (
     roi_pool_3d,
     sample_proposals,
 )
-from .rpn import Proposals, RegionProposalNetwork, RPNHead
+from .rpn import Proposals, RegionProposalNetwork, RPNHead, neighbourhood_max
 
 __all__ = [
     "BackProjection",
@@ -42,4 +42,5 @@ __all__ = [
     "Proposals",
     "RegionProposalNetwork",
     "RPNHead",
+    "neighbourhood_max",
 ]

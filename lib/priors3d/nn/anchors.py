@@ -202,14 +202,37 @@ class AnchorGenerator(nn.Module):
         ``((i * y + j) * z + k) * A_l + a``, the order in which :class:`~priors3d.nn.rpn.RPNHead`
         flattens its outputs.
         """
-        sizes = self.sizes(level)
+        axes, half = self._cell_centres(level, feature_shape), 0.5 * self.sizes(level)[None]
+        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 1, 3)
+        return torch.cat([centres - half, centres + half], dim=-1).reshape(-1, 6)
+
+    def intersecting(self, level: int, feature_shape: Sequence[int], boxes) -> torch.Tensor:
+        """(x*y*z*A_l,) bool in :meth:`anchors`' order: the anchors whose box overlaps at least one of
+        ``boxes`` (G, 6) on every axis (``min(hi) - max(lo) > 0``), so that every other anchor has IoU 0
+        with all of them. The test runs per axis on the (cells, A_l) extents, with the same floating-point
+        values as :meth:`anchors`, and is joined over the axes by broadcasting: no (G, N) IoU is formed.
+        """
+        b = torch.as_tensor(boxes, dtype=torch.float32, device=self.sizes_0.device)
+        if b.ndim != 2 or b.shape[1] != 6:
+            raise ValueError(f"boxes must have shape (G, 6), got {tuple(b.shape)}")
+        half = 0.5 * self.sizes(level)  # (A, 3)
+        overlap = []
+        for axis, centres in enumerate(self._cell_centres(level, feature_shape)):
+            lo, hi = centres[:, None] - half[:, axis], centres[:, None] + half[:, axis]  # (cells, A)
+            upper = torch.minimum(hi[None], b[:, None, None, axis + 3])
+            overlap.append(upper - torch.maximum(lo[None], b[:, None, None, axis]) > 0)  # (G, cells, A)
+        ox, oy, oz = overlap
+        joined = ox[:, :, None, None] & oy[:, None, :, None] & oz[:, None, None]  # (G, x, y, z, A)
+        return joined.any(dim=0).reshape(-1)
+
+    def _cell_centres(self, level: int, feature_shape: Sequence[int]) -> list[torch.Tensor]:
+        """The anchor centres of ``level`` along each axis of a ``feature_shape`` (x, y, z) map: 3 float32
+        tensors of ``stride * (cell + 0.5)`` input voxels."""
+        device = self.sizes(level).device
         shape = tuple(feature_shape)
         if len(shape) != 3 or any(int(n) != n or n < 1 for n in shape):
             raise ValueError(f"feature_shape={feature_shape!r} must be 3 positive integers (x, y, z)")
-        axes = [(torch.arange(n, device=sizes.device, dtype=torch.float32) + 0.5) * self.stride for n in shape]
-        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 1, 3)
-        half = 0.5 * sizes[None]
-        return torch.cat([centres - half, centres + half], dim=-1).reshape(-1, 6)
+        return [(torch.arange(n, device=device, dtype=torch.float32) + 0.5) * self.stride for n in shape]
 
     def assign_level(self, boxes) -> torch.Tensor:
         """Level whose anchor shapes fit each box (N, 6) best (highest :func:`shape_iou`) -> (N,) long.
