@@ -87,8 +87,8 @@ class Proposals:
 def neighbourhood_max(values: torch.Tensor) -> torch.Tensor:
     """(x, y, z, ...) -> the largest value over the 3 x 3 x 3 cells around each cell (those inside the grid),
     separately for each trailing index: ``max_pool3d`` with kernel 3, stride 1 and padding 1, as one
-    running maximum per axis (a maximum is exact, so the values are the same; 10x faster than
-    ``max_pool3d`` on the (A, x, y, z) view of the RPN's scores on one thread)."""
+    running maximum per axis (a maximum is exact, so the values are the same): 0.7 ms against 14.9 ms for
+    ``max_pool3d`` on the (A, x, y, z) view of a chunk's 28 x 28 x 20 x 12 scores, one thread."""
     for axis in range(3):
         n = values.shape[axis]
         if n == 1:
