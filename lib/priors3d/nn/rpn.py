@@ -336,8 +336,8 @@ class RegionProposalNetwork(nn.Module):
         if grids is None:
             iou = box_iou(gt, anchors)
         else:
-            generator = self.anchor_generator
-            overlapping = torch.cat([generator.intersecting(level, cells, gt) for level, cells in enumerate(grids)])
+            overlapping = torch.cat([self.anchor_generator.intersecting(level, cells, gt)
+                                     for level, cells in enumerate(grids)])
             if overlapping.numel() != anchors.shape[0]:
                 raise ValueError(f"grids {list(grids)} hold {overlapping.numel()} anchors, anchors {anchors.shape[0]}")
             columns = torch.nonzero(overlapping).flatten()
