@@ -727,8 +727,11 @@ def main(argv=None) -> int:
         print(f"error: --voxel-size={args.voxel_size} must be positive (metres)", file=sys.stderr)
         return 2
     keep_freed_memory()  # one command per process: its steps reuse their pages (priors3d.memory)
+    finished = False
     try:
-        return args.run(args)
+        code = args.run(args)
+        finished = True
+        return code
     finally:  # a trainer under torchrun joined a process group (only trainers import the module)
         if "priors3d.train.distributed" in sys.modules:
-            sys.modules["priors3d.train.distributed"].shutdown()
+            sys.modules["priors3d.train.distributed"].shutdown(wait_for_others=finished)

@@ -119,8 +119,9 @@ def test_a_small_single_sample_is_convolved_by_onednn_with_the_same_values(shape
     g = torch.randn_like(expected)
     got = torch.autograd.grad(out, (x, conv.weight, conv.bias), g.float())
     want = torch.autograd.grad(expected, (x64, reference.weight, reference.bias), g)
-    for a, b in zip(got, want):
-        torch.testing.assert_close(a.double(), b, rtol=1e-4, atol=1e-4)
+    for a, b in zip(got, want):  # a weight-gradient entry sums ~10^4 products: float32 rounding of the sum
+        # scales with its largest entries (oneDNN's AVX-512 kernels sum in another order than its AVX2 ones)
+        torch.testing.assert_close(a.double(), b, rtol=1e-4, atol=1e-5 * b.abs().max().item())
 
 
 def test_only_the_slow_cases_are_widened():

@@ -136,9 +136,10 @@ class _ChannelsLastBatchNorm(torch.autograd.Function):
 
 
 class BatchNorm3d(nn.BatchNorm3d):
-    """``nn.BatchNorm3d`` that, in training on the CPU, normalises a channels-last input
-    (:func:`stack_channels_last`) with numerically stable batch statistics; any other input is
-    ``nn.BatchNorm3d``'s own. Same parameters, buffers and state dict.
+    """``nn.BatchNorm3d`` that, in training on the CPU, normalises a float32 channels-last input
+    (:func:`stack_channels_last`) with numerically stable batch statistics; any other input (another dtype,
+    such as bfloat16 under autocast, whose statistics torch keeps in float32 itself) is ``nn.BatchNorm3d``'s
+    own. Same parameters, buffers and state dict.
 
     Why: torch's channels-last BatchNorm kernel on the CPU computes the variance in one pass, which loses
     digits when a channel's mean is large against its spread (relative error 3e-5 of the output at mean /
@@ -148,7 +149,8 @@ class BatchNorm3d(nn.BatchNorm3d):
     """
 
     def forward(self, x):
-        if not (self.training and x.device.type == "cpu" and x.dim() == 5 and not x.is_contiguous()
+        if not (self.training and x.device.type == "cpu" and x.dtype == torch.float32 and x.dim() == 5
+                and not x.is_contiguous()
                 and x.is_contiguous(memory_format=torch.channels_last_3d)
                 and self.track_running_stats and self.running_mean is not None):
             return super().forward(x)

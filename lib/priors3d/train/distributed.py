@@ -90,9 +90,16 @@ def _rank_device(device: str) -> str:
     return str(device)
 
 
-def shutdown() -> None:
-    """Leave the process group (a no-op in a single process)."""
+def shutdown(wait_for_others: bool = True) -> None:
+    """Leave the process group (a no-op in a single process).
+
+    ``wait_for_others``: first meet every rank at a barrier, so that no rank tears its connections down
+    while another still holds them (rank 0 alone chooses 3D-SIS's mask threshold after training, and a
+    gloo rank that leaves before it aborts the process: "terminate called without an active exception").
+    A rank that failed passes False and leaves at once; torchrun then stops the others."""
     if dist.is_available() and dist.is_initialized():
+        if wait_for_others:
+            dist.barrier()
         dist.destroy_process_group()
 
 
