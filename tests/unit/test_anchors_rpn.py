@@ -98,6 +98,17 @@ def test_anchor_generator_order_centres_and_buffers():
     np.testing.assert_allclose(state["sizes_1"].numpy(), SIZES[1])
 
 
+def test_levels_may_have_their_own_strides():
+    gen = AnchorGenerator(SIZES, stride=[4, 1])
+    assert gen.strides == (4, 1)
+    np.testing.assert_array_equal(gen.anchors(0, (2, 3, 4)).numpy(), AnchorGenerator(SIZES, 4).anchors(0, (2, 3, 4)).numpy())
+    fine = gen.anchors(1, (3, 1, 1)).reshape(3, -1, 6)  # the anchors of cell i are centred on voxel i's centre
+    np.testing.assert_allclose(((fine[..., :3] + fine[..., 3:]) / 2)[:, :, 0].numpy(), [[0.5] * 2, [1.5] * 2, [2.5] * 2])
+    for bad in ([4], [4, 0], [4, 1.5]):
+        with pytest.raises(ValueError, match="one per level"):
+            AnchorGenerator(SIZES, stride=bad)
+
+
 def test_assign_level_picks_the_best_fitting_anchor_shape():
     gen = AnchorGenerator(SIZES, stride=4)
     boxes = torch.tensor([[0.0, 0, 0, 4, 4, 5], [3, 3, 3, 19, 11, 11], [0, 0, 0, 11, 11, 13]])

@@ -13,7 +13,7 @@ from priors3d.data.datasets import (ChunkDataset, detection_sample, geometry_inp
 from priors3d.data.prepare import make_chunk
 from priors3d.eval.detection import MASK_THRESHOLDS, choose_mask_threshold, predicted_instances, scan_instances
 from priors3d.geometry.boxes import boxes_voxels_to_metres
-from priors3d.models.sis import SIS3D, STAGES, Detections, SISConfig, anchors_from_boxes
+from priors3d.models.sis import SIS3D, STAGES, Detections, SISConfig, anchors_from_boxes, thin_anchor_split
 from priors3d.nn.blocks import BatchNorm3d, stack_channels_last
 from priors3d.nn.detector import DetectorConfig
 from priors3d.nn.mask import MaskBackbone, box_mask_logits, box_window, mask_targets, merge_windows
@@ -228,6 +228,34 @@ def test_roi_align_and_jittered_rois_reach_the_roi_head_and_its_gradient_the_bac
     (losses["loss_cls"] + losses["loss_box"]).backward()  # the classifier's losses alone
     last = model.backbone.level2[0]
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in last.parameters())
+
+
+def test_thin_anchor_split_by_the_shortest_side():
+    small = [[5.0, 5.0, 6.0], [3.2, 8.5, 6.6], [9.2, 3.1, 6.8], [6.0, 11.0, 10.0]]
+    others, thin = thin_anchor_split(small, 0.08, 0.3)  # 3.2 and 3.1 voxels are 0.256 and 0.248 m
+    assert thin == [small[1], small[2]] and others == [small[0], small[3]]
+    for side in (0.1, 0.5):  # none thin, all thin
+        with pytest.raises(ValueError, match="thin_anchor_side"):
+            thin_anchor_split(small, 0.08, side)
+
+
+def test_the_thin_anchors_are_a_third_level_at_full_resolution(scans):
+    plain = geo_model(scans)
+    side = float(min(min(a) for a in plain.config.anchors_small)) * plain.config.voxel_size
+    model = geo_model(scans, thin_anchor_side=side)
+    rpn = model.rpn.anchor_generator
+    assert rpn.strides == (2, 2, 1) and plain.rpn.anchor_generator.strides == (2, 2)
+    assert rpn.num_anchors(0) + rpn.num_anchors(2) == plain.rpn.anchor_generator.num_anchors(0) and rpn.num_anchors(2) >= 1
+    assert model.roi_head.pooler.level_to_map == [1, 1, 1] and plain.backbone.fine is None
+    sample = detection_sample(make_chunk(scans[0], (0, 0, 0), (21, 20, 27), max_frames=0))
+    geometry, _ = model.input_volumes([sample])
+    level1, level2, fine = model.backbone(geometry)
+    assert fine.shape == (1, model.config.fine_width, 21, 20, 27) and level2.shape[2:] == (10, 10, 13)
+    losses = model.losses(sample, "classifier", generator=torch.Generator().manual_seed(0))
+    (losses["loss_rpn_cls"] + losses["loss_rpn_box"]).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.backbone.fine_geometry.parameters())
+    det = model.predict(sample)
+    assert det.masks.shape[1:] == (21, 20, 27)
 
 
 def test_the_channels_last_layout_changes_no_loss_and_no_gradient(scans):

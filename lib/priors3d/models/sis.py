@@ -42,7 +42,7 @@ from ..nn.detector import ColorDetector, DetectorConfig
 from ..nn.mask import MaskBackbone, box_mask_logits, mask_targets
 from ..nn.matching import IGNORE, POSITIVE, Matcher
 
-__all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "window_masks", "STAGES"]
+__all__ = ["SISConfig", "SISBackbone", "SIS3D", "Detections", "window_masks", "thin_anchor_split", "STAGES"]
 
 #: Training stages of Section 3.6, each keeping the losses before it (1:1).
 STAGES = ("rpn", "classifier", "mask")
@@ -72,13 +72,21 @@ class SISConfig(DetectorConfig):
     rpn_pre_nms_peaks: bool = True
     roi_align: bool = True
     cls_gt_jitter: int = 4
+    # thin anchors at full resolution: the small anchors whose shortest side is at most ``thin_anchor_side``
+    # metres form a third RPN level at stride 1, on a map of ``fine_width`` channels (None: none;
+    # SISBackbone, docs/3d-sis.md section 7)
+    thin_anchor_side: float | None = None
+    fine_width: int = 16
 
 
 class SISBackbone(nn.Module):
     """Detection backbone (Table 3.8 geo_*, color_*, combine_*): two feature maps at ``stride``.
 
     forward: geometry (B, 2, X, Y, Z), color (B, C, X, Y, Z) or None ->
-    [level1 (B, F, x, y, z), level2 (B, F, x, y, z)] with x = floor(X / stride) etc.
+    [level1 (B, F, x, y, z), level2 (B, F, x, y, z)] with x = floor(X / stride) etc. With
+    ``config.thin_anchor_side`` a third map follows at full resolution for the thin anchors, fine
+    (B, fine_width, X, Y, Z): two 3x3x3 convolutions of 8 channels on the geometry, concatenated with level1
+    upsampled to the input grid (nearest), joined by a 1x1x1 convolution. The colour reaches it through level1.
     """
 
     def __init__(self, config: SISConfig):
@@ -105,6 +113,10 @@ class SISBackbone(nn.Module):
         w = config.combine_width
         self.level1 = nn.Sequential(conv_relu(joined, w, 3, norm=bn), Bottleneck3d(w, norm=bn))  # combine_1..4
         self.level2 = nn.Sequential(Bottleneck3d(w, norm=bn), nn.MaxPool3d(3, 1, 1))  # combine_5 .. combine_8
+        self.fine_geometry = self.fine = None
+        if config.thin_anchor_side is not None:
+            self.fine_geometry = nn.Sequential(conv_relu(GEOMETRY_CHANNELS, 8, 3, norm=bn), conv_relu(8, 8, 3, norm=bn))
+            self.fine = conv_relu(w + 8, config.fine_width, 1, norm=bn)
 
     def forward(self, geometry, color=None):
         x = self.geometry(geometry)
@@ -113,7 +125,23 @@ class SISBackbone(nn.Module):
                 raise ValueError("this backbone uses colour; pass color (B, C, X, Y, Z)")
             x = torch.cat([x, self.color(color)], dim=1)
         f1 = self.level1(x)
-        return [f1, self.level2(f1)]
+        maps = [f1, self.level2(f1)]
+        if self.fine is not None:
+            up = F.interpolate(f1, size=tuple(geometry.shape[2:]), mode="nearest")
+            maps.append(self.fine(torch.cat([up, self.fine_geometry(geometry)], dim=1)))
+        return maps
+
+
+def thin_anchor_split(anchors_small, voxel_size: float, thin_side: float) -> tuple[list, list]:
+    """The small anchor sizes (A, 3) in voxels split into (the others, the thin ones): thin when the shortest
+    side is at most ``thin_side`` metres. Both parts must be non-empty."""
+    small = torch.as_tensor(anchors_small, dtype=torch.float64)
+    thin = small.min(dim=1).values * voxel_size <= thin_side
+    if thin.all() or not thin.any():
+        sides = (small.min(dim=1).values * voxel_size).tolist()
+        raise ValueError(f"thin_anchor_side={thin_side!r} m makes {int(thin.sum())} of the {len(small)} small anchors "
+                         f"thin (their shortest sides: {[round(v, 3) for v in sides]} m); expected some but not all")
+    return small[~thin].tolist(), small[thin].tolist()
 
 
 @dataclass
@@ -171,9 +199,14 @@ class SIS3D(ColorDetector):
         super().__init__(config, color_encoder)
         self.backbone = SISBackbone(config)
         w = config.combine_width
-        self.rpn = self._build_rpn([w, w], config.stride)
+        if config.thin_anchor_side is None:
+            self.rpn = self._build_rpn([w, w], config.stride)
+        else:  # a third level: the thin anchors at stride 1 on the fine map
+            small, thin = thin_anchor_split(config.anchors_small, config.voxel_size, config.thin_anchor_side)
+            self.rpn = self._build_rpn([w, w, config.fine_width], [config.stride, config.stride, 1],
+                                       anchors=[small, config.anchors_large, thin])
         # Every RoI pools from the last feature map, as Table 3.8's cls_1 reads the end of the backbone.
-        self.roi_head = self._build_roi_head(w, config.stride, (1, 1), self.rpn)
+        self.roi_head = self._build_roi_head(w, config.stride, (1,) * self.rpn.num_levels, self.rpn)
         self.mask_matcher = Matcher([config.mask_iou], [IGNORE, POSITIVE])
         self.mask_backbone = MaskBackbone(GEOMETRY_CHANNELS, config.color_channels if config.use_color else 0,
                                           config.num_classes, config.mask_branch_width, config.mask_width)
@@ -206,7 +239,7 @@ class SIS3D(ColorDetector):
                                      propose=stage != "rpn")
         if stage == "rpn":
             return losses
-        losses.update(self.roi_head.losses(features, proposals, [s.boxes for s in samples],
+        losses.update(self.roi_head.losses(features[:2], proposals, [s.boxes for s in samples],
                                            [s.labels for s in samples], generator=generator))
         if stage == "mask":
             colors = [None] * len(samples) if color is None else list(color)
@@ -255,7 +288,7 @@ class SIS3D(ColorDetector):
             features = self.backbone(geometry, color)
             shape = tuple(sample.geometry.shape[1:])
             proposals, _ = self.rpn(features, shape)
-            boxes, labels, scores = self.roi_head.predict(features, proposals, shape)[0]
+            boxes, labels, scores = self.roi_head.predict(features[:2], proposals, shape)[0]
             if not with_masks:
                 return Detections(boxes, labels, scores)
             windows = [(lo, torch.sigmoid(crop)) for lo, crop in

@@ -160,20 +160,23 @@ class AnchorGenerator(nn.Module):
         sizes_per_level: one (A_l, 3) array or tensor of anchor extents in input voxels per level.
             Stored as buffers ``sizes_<l>`` (float32), so they travel with ``state_dict`` and
             ``.to(device)``.
-        stride: input voxels per feature cell (4 in 3D-SIS, both levels).
+        stride: input voxels per feature cell (4 in 3D-SIS, both levels): one integer for every level, or one
+            per level (a finer map for the small anchors, ``docs/3d-sis.md`` section 7).
 
-    An anchor of cell (i, j, k) is centred at ``stride * (cell + 0.5)``, the centre of the input
-    block the cell covers. (The reference centres it at ``stride * cell``, half a cell towards
+    An anchor of cell (i, j, k) of a level of stride s is centred at ``s * (cell + 0.5)``, the centre of the
+    input block the cell covers. (The reference centres it at ``stride * cell``, half a cell towards
     the origin; with continuous voxel coordinates the block centre is the consistent choice.)
     """
 
-    def __init__(self, sizes_per_level: Sequence, stride: int):
+    def __init__(self, sizes_per_level: Sequence, stride: int | Sequence[int]):
         super().__init__()
         if len(sizes_per_level) < 1:
             raise ValueError("sizes_per_level must hold at least one level")
-        if int(stride) != stride or stride < 1:
-            raise ValueError(f"stride={stride!r} must be a positive integer")
-        self.stride = int(stride)
+        strides = [stride] * len(sizes_per_level) if np.isscalar(stride) else list(stride)
+        if len(strides) != len(sizes_per_level) or any(int(s) != s or s < 1 for s in strides):
+            raise ValueError(f"stride={stride!r} must be a positive integer or one per level "
+                             f"({len(sizes_per_level)})")
+        self.strides = tuple(int(s) for s in strides)
         self._num_levels = len(sizes_per_level)
         for level, sizes in enumerate(sizes_per_level):
             arr = _as_sizes(sizes, f"sizes_per_level[{level}]")
@@ -227,12 +230,13 @@ class AnchorGenerator(nn.Module):
 
     def _cell_centres(self, level: int, feature_shape: Sequence[int]) -> list[torch.Tensor]:
         """The anchor centres of ``level`` along each axis of a ``feature_shape`` (x, y, z) map: 3 float32
-        tensors of ``stride * (cell + 0.5)`` input voxels."""
+        tensors of ``stride * (cell + 0.5)`` input voxels, the level's stride."""
         device = self.sizes(level).device
         shape = tuple(feature_shape)
         if len(shape) != 3 or any(int(n) != n or n < 1 for n in shape):
             raise ValueError(f"feature_shape={feature_shape!r} must be 3 positive integers (x, y, z)")
-        return [(torch.arange(n, device=device, dtype=torch.float32) + 0.5) * self.stride for n in shape]
+        stride = self.strides[level]
+        return [(torch.arange(n, device=device, dtype=torch.float32) + 0.5) * stride for n in shape]
 
     def assign_level(self, boxes) -> torch.Tensor:
         """Level whose anchor shapes fit each box (N, 6) best (highest :func:`shape_iou`) -> (N,) long.
@@ -251,4 +255,4 @@ class AnchorGenerator(nn.Module):
 
     def extra_repr(self) -> str:
         counts = [self.num_anchors(level) for level in range(self._num_levels)]
-        return f"stride={self.stride}, anchors_per_level={counts}"
+        return f"strides={self.strides}, anchors_per_level={counts}"

@@ -125,11 +125,15 @@ class ColorDetector(nn.Module):
         geometry = stack([s.geometry for s in samples], self.channels_last_geometry)
         return geometry, None if colors[0] is None else stack(colors, self.channels_last_color)
 
-    def _build_rpn(self, in_channels: Sequence[int], stride: int, head_norm: str | None = None) -> RegionProposalNetwork:
-        """The 3D-RPN of the config on feature maps of ``in_channels`` (small anchors first) at ``stride``."""
+    def _build_rpn(self, in_channels: Sequence[int], stride: int | Sequence[int], head_norm: str | None = None,
+                   anchors: Sequence | None = None) -> RegionProposalNetwork:
+        """The 3D-RPN of the config on feature maps of ``in_channels`` at ``stride`` input voxels per cell (one
+        for every level, or one per level); ``anchors``: the (A_l, 3) sizes of each level, by default the
+        config's small and large ones."""
         cfg = self.config
-        anchors = [torch.tensor(cfg.anchors_small, dtype=torch.float32),
-                   torch.tensor(cfg.anchors_large, dtype=torch.float32)]
+        if anchors is None:
+            anchors = [cfg.anchors_small, cfg.anchors_large]
+        anchors = [torch.tensor(a, dtype=torch.float32) for a in anchors]
         return RegionProposalNetwork(
             list(in_channels), anchors, stride=stride, hidden_channels=cfg.rpn_hidden,
             positive_threshold=cfg.rpn_positive, negative_threshold=cfg.rpn_negative,
@@ -140,7 +144,8 @@ class ColorDetector(nn.Module):
 
     def _build_roi_head(self, in_channels: int, stride: int, level_to_map: Sequence[int],
                         rpn: RegionProposalNetwork) -> RoIHead:
-        """The RoI head of the config, pooling 4 x 4 x 4 (Section 3.5.3) from the maps of ``level_to_map``."""
+        """The RoI head of the config, pooling 4 x 4 x 4 (Section 3.5.3) from two maps at ``stride``, the map of
+        each anchor level given by ``level_to_map``."""
         cfg = self.config
         return RoIHead(
             in_channels, cfg.num_classes, spatial_scales=[1.0 / stride] * 2, level_to_map=tuple(level_to_map),

@@ -110,7 +110,8 @@ class RegionProposalNetwork(nn.Module):
             from :func:`~priors3d.nn.anchors.kmeans_anchor_sizes` and
             :func:`~priors3d.nn.anchors.split_anchor_sizes`). Kept as buffers of
             :attr:`anchor_generator`, so ``state_dict`` carries them.
-        stride: input voxels per feature cell, shared by all levels (4 in 3D-SIS).
+        stride: input voxels per feature cell, one integer shared by all levels (4 in 3D-SIS) or one per level
+            (:class:`~priors3d.nn.anchors.AnchorGenerator`).
         hidden_channels: width of each head's 3x3x3 layer (256 in Table 3.8; 64 suits a CPU).
         positive_threshold, negative_threshold, allow_low_quality: the :class:`Matcher` (0.35 / 0.15).
         batch_size_per_scan, positive_fraction: anchors sampled per scan for the loss (64, 0.5;
@@ -149,7 +150,7 @@ class RegionProposalNetwork(nn.Module):
         self,
         in_channels: Sequence[int],
         anchor_sizes: Sequence,
-        stride: int,
+        stride: int | Sequence[int],
         hidden_channels: int = 64,
         positive_threshold: float = 0.35,
         negative_threshold: float = 0.15,
