@@ -237,17 +237,17 @@ def _checkpoint(model: str, models: Path, variant: str, seed: int) -> Path:
 CSC_VARIANTS = ("csc", "pointcontrast")
 
 #: Minutes of each main-job training of one seed (model, variant or network), one torch thread, two
-#: trainings side by side on the 2-core machine, 3D-SIS with its mask-threshold choice: the seed-0 runs of the
-#: fresh clone of 0536d8a on the AVX-512 machine (docs/main-job.md "Measured times"), 3D-SIS's at twice
-#: that schedule (the runs of docs/3d-sis.md section 7, "Twice the schedule"; geo+1view and geo+3views
-#: doubled); only the order matters here. The trainings of a seed run in one pool, longest first, so
+#: trainings side by side on the 2-core machine, 3D-SIS with its mask-threshold choice: the mean of the whole
+#: runs of fresh clones of fd70a92 and 2e3a2e0 (docs/main-job.md "Measured times"; only the order matters
+#: here, and both runs give it). The trainings of a seed run in one pool, longest first, so
 #: that the two workers end together: a model's short run fills the time another model's long run leaves,
 #: where one pool per model left a core idle at the end of each (3D-SIS's four variants cannot be split into
 #: two equal halves). The decoupled baselines' networks train for seed 0.
-TRAINING_MINUTES = {("sis", "geo+5views"): 16.2, ("sis", "geo+1view"): 14.8, ("sis", "geo+3views"): 13.6,
-                    ("sis", "geo"): 12.7, ("revealnet", "revealnet"): 8.6, ("revealnet", "no-proxy"): 8.4,
-                    ("revealnet", "no-color"): 7.2, ("revealnet", "no-compl"): 6.4, ("csc", "csc"): 6.2,
-                    ("csc", "pointcontrast"): 5.6, ("completion", "scene"): 1.8, ("completion", "shape"): 0.5}
+TRAINING_MINUTES = {("revealnet", "no-proxy"): 18.6, ("revealnet", "revealnet"): 18.5,
+                    ("sis", "geo+5views"): 17.5, ("sis", "geo+3views"): 17.3, ("sis", "geo+1view"): 16.3,
+                    ("revealnet", "no-color"): 15.0, ("sis", "geo"): 12.7, ("revealnet", "no-compl"): 11.5,
+                    ("csc", "csc"): 7.3, ("csc", "pointcontrast"): 6.4, ("completion", "scene"): 2.9,
+                    ("completion", "shape"): 0.6}
 
 
 def _training_jobs(seed: int) -> list[tuple]:
