@@ -136,11 +136,11 @@ def thin_anchor_split(anchors_small, voxel_size: float, thin_side: float) -> tup
     """The small anchor sizes (A, 3) in voxels split into (the others, the thin ones): thin when the shortest
     side is at most ``thin_side`` metres. Both parts must be non-empty."""
     small = torch.as_tensor(anchors_small, dtype=torch.float64)
-    thin = small.min(dim=1).values * voxel_size <= thin_side
+    sides = small.min(dim=1).values * voxel_size  # (A,) shortest side of each anchor, metres
+    thin = sides <= thin_side
     if thin.all() or not thin.any():
-        sides = (small.min(dim=1).values * voxel_size).tolist()
         raise ValueError(f"thin_anchor_side={thin_side!r} m makes {int(thin.sum())} of the {len(small)} small anchors "
-                         f"thin (their shortest sides: {[round(v, 3) for v in sides]} m); expected some but not all")
+                         f"thin (their shortest sides: {[round(v, 3) for v in sides.tolist()]} m); expected some but not all")
     return small[~thin].tolist(), small[thin].tolist()
 
 
