@@ -237,17 +237,18 @@ def _checkpoint(model: str, models: Path, variant: str, seed: int) -> Path:
 CSC_VARIANTS = ("csc", "pointcontrast")
 
 #: Minutes of each main-job training of one seed (model, variant or network), one torch thread, two
-#: trainings side by side on the 2-core machine, 3D-SIS with its mask-threshold choice: the mean of the whole
-#: runs of fresh clones of fd70a92 and 2e3a2e0 (docs/main-job.md "Measured times"; only the order matters
-#: here, and both runs give it). The trainings of a seed run in one pool, longest first, so
-#: that the two workers end together: a model's short run fills the time another model's long run leaves,
-#: where one pool per model left a core idle at the end of each (3D-SIS's four variants cannot be split into
-#: two equal halves). The decoupled baselines' networks train for seed 0.
-TRAINING_MINUTES = {("revealnet", "no-proxy"): 18.6, ("revealnet", "revealnet"): 18.5,
-                    ("sis", "geo+5views"): 17.5, ("sis", "geo+3views"): 17.3, ("sis", "geo+1view"): 16.3,
-                    ("revealnet", "no-color"): 15.0, ("sis", "geo"): 12.7, ("revealnet", "no-compl"): 11.5,
-                    ("csc", "csc"): 7.3, ("csc", "pointcontrast"): 6.4, ("completion", "scene"): 2.9,
-                    ("completion", "shape"): 0.6}
+#: trainings side by side on the 2-core machine, 3D-SIS with its mask-threshold choice. 3D-SIS: the whole
+#: run of a fresh clone of e1a81ff, whose 3D-SIS already trained (500, 600, 500) steps; RevealNet: that run's
+#: 600-step times doubled for its 1200 steps; the rest as measured there (docs/main-job.md "Measured times";
+#: only the order matters here). The trainings of a seed run in one pool, longest first, so that the two
+#: workers end together: a model's short run fills the time another model's long run leaves, where one pool
+#: per model left a core idle at the end of each (3D-SIS's four variants cannot be split into two equal
+#: halves). The decoupled baselines' networks train for seed 0.
+TRAINING_MINUTES = {("revealnet", "revealnet"): 19.8, ("revealnet", "no-proxy"): 18.5,
+                    ("sis", "geo+3views"): 16.3, ("sis", "geo+5views"): 13.1, ("sis", "geo"): 12.9,
+                    ("sis", "geo+1view"): 12.4, ("revealnet", "no-color"): 12.1, ("revealnet", "no-compl"): 7.3,
+                    ("csc", "csc"): 4.0, ("csc", "pointcontrast"): 3.4, ("completion", "scene"): 1.4,
+                    ("completion", "shape"): 0.4}
 
 
 def _training_jobs(seed: int) -> list[tuple]:

@@ -64,7 +64,7 @@ class RevealNetRecipe(Recipe):
 
     STAGES: ClassVar[tuple] = STAGES
 
-    steps: tuple = (600,)
+    steps: tuple = (1200,)
     num_views: int = MAX_CHUNK_FRAMES
 
     def __post_init__(self):

@@ -54,7 +54,7 @@ class SISRecipe(Recipe):
 
     STAGES: ClassVar[tuple] = STAGES
 
-    steps: tuple = (250, 300, 250)
+    steps: tuple = (500, 600, 500)
 
 
 RECIPES = {"compact": SISRecipe(), "quick": SISRecipe(steps=(4, 4, 4), lr_decay_steps=4, checkpoint_every=2)}
