@@ -129,6 +129,14 @@ def test_config_round_trip_validation_and_presets():
         ScanConfig(room_size_range=(2.0, 6.0))
     with pytest.raises(ValueError, match="unknown"):
         ScanConfig.from_dict({"voxels": 1})
+    with pytest.raises(ValueError, match="lookalike"):
+        ScanConfig(lookalike="yes")
+    # the option is stored only when on, so the standard presets' stored configuration is unchanged
+    assert "lookalike" not in PRESETS["compact"].to_dict() and PRESETS["lookalike"].to_dict()["lookalike"]
+    assert {k: v for k, v in PRESETS["lookalike"].to_dict().items() if k != "lookalike"} == PRESETS["compact"].to_dict()
+    shelves = [o for seed in range(6) for o in sample_scan_room(seed, PRESETS["lookalike"]).objects
+               if o.class_name == "bookshelf"]
+    assert shelves and all(o.built_as == "cabinet" for o in shelves)
     # the compact preset keeps its largest room within about 80 x 80 x 40 voxels
     big = sample_room(0, 4, size=(6.0, 6.0), height=2.8)
     assert all(s <= lim for s, lim in zip(scan_grid(big, PRESETS["compact"]).shape, (80, 80, 40)))

@@ -10,6 +10,7 @@ import pytest
 from priors3d.classes import THING_NAMES
 from priors3d.representations import signed_distance
 from priors3d.synth.furniture import (
+    LOOKALIKES,
     PALETTES,
     PARAM_RANGES,
     SIZE_RANGES,
@@ -130,6 +131,32 @@ def test_colour_separates_cabinets_from_bookshelves():
     shelf = np.mean([_mean_colour(_spec("bookshelf", s)) for s in range(10)], axis=0)
     assert np.linalg.norm(cab - shelf) > 60.0
     assert _nearest_mean_accuracy("cabinet", "bookshelf", range(10), range(100, 110)) == 1.0
+
+
+def test_lookalike_bookshelf_is_a_wooden_cabinet():
+    shelf = sample_furniture("bookshelf", np.random.default_rng(5), shape="cabinet")
+    cabinet = sample_furniture("cabinet", np.random.default_rng(5))
+    assert shelf.built_as == "cabinet" and shelf.semantic_id != cabinet.semantic_id
+    assert shelf.params == cabinet.params  # the same draws: the same sizes, doors and handles
+    shelf_parts = build_furniture_parts(shelf)
+    cabinet_parts = build_furniture_parts(FurnitureSpec(**{**vars(shelf), "class_name": "cabinet", "shape": None}))
+    assert [n for n, _ in shelf_parts] == [n for n, _ in cabinet_parts]
+    for (_, a), (_, b) in zip(shelf_parts, cabinet_parts):
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+    # the body wears a wood of the bookshelf's palette (jittered), not a cabinet paint
+    woods = np.array(list(LOOKALIKES["bookshelf", "cabinet"]["paint"].values()), float)
+    paints = np.array(list(PALETTES["cabinet"]["paint"].values()), float)
+    body = np.array(shelf.colors["paint"], float)
+    assert np.linalg.norm(woods - body, axis=1).min() < np.linalg.norm(paints - body, axis=1).min()
+    assert FurnitureSpec.from_dict(json.loads(json.dumps(shelf.to_dict()))) == shelf
+    assert "shape" not in cabinet.to_dict()  # a piece of its own shape is stored as before lookalikes
+
+
+def test_only_lookalike_pairs_take_another_shape():
+    with pytest.raises(ValueError, match="shape='chair'"):
+        sample_furniture("bookshelf", np.random.default_rng(0), shape="chair")
+    with pytest.raises(ValueError, match="shape='cabinet' for a sofa"):
+        FurnitureSpec("sofa", shape="cabinet")
 
 
 def test_colour_separates_trash_bins_from_small_cabinets():

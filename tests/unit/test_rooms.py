@@ -208,7 +208,17 @@ def test_fixed_size_height_and_classes():
     assert {o.class_name for o in room.objects} <= {"cabinet", "bookshelf"}
 
 
+def test_shapes_build_bookshelves_as_cabinets():
+    room = sample_room(2, num_objects=(6, 6), classes=["cabinet", "bookshelf"], shapes={"bookshelf": "cabinet"})
+    shelves = [o for o in room.objects if o.class_name == "bookshelf"]
+    assert shelves and all(o.shape == "cabinet" for o in shelves)
+    assert all(o.shape is None for o in room.objects if o.class_name == "cabinet")
+    assert SceneSpec.from_dict(room.to_dict()).to_dict() == room.to_dict()
+
+
 @pytest.mark.parametrize("kwargs, word", [
+    (dict(shapes={"sofa": "cabinet"}), "shapes"),
+    (dict(shapes=["bookshelf"]), "shapes"),
     (dict(seed=-1), "seed"),
     (dict(seed=1.5), "seed"),
     (dict(num_objects=(5, 3)), "num_objects"),

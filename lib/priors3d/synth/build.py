@@ -51,13 +51,14 @@ Presets (:data:`PRESETS`) scale the dissertation's data down for a CPU: it uses 
 328 x 256 colour images (Sections 3.4 and 4.5.1); ``"compact"`` uses 8 cm voxels, 192 x 144 images and
 40 frames with rooms of at most 6 x 6 m (grid at most 79 x 79 x 39 voxels), ``"tiny"`` 12 cm voxels,
 96 x 72 images and 16 frames with rooms of at most 4.5 x 4.5 m, for tests and ``data_small``.
+``"lookalike"`` is compact with every bookshelf built in a cabinet's shape (``ScanConfig.lookalike``).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from numbers import Integral, Real
 
 import numpy as np
@@ -70,7 +71,7 @@ from ..representations import mesh_to_occupancy, sample_surface
 from .rooms import ROOM_SIZE_RANGE, SceneSpec, build_room, sample_room
 from .scanner import DepthNoise, kinect_intrinsics, scan_trajectory, scene_from_objects
 
-__all__ = ["ScanConfig", "PRESETS", "scan_grid", "sample_scan_room", "build_scan"]
+__all__ = ["ScanConfig", "PRESETS", "LOOKALIKE_SHAPES", "scan_grid", "sample_scan_room", "build_scan"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,10 @@ class ScanConfig:
             that mesh is at most this many voxels from its centre.
         surface_samples_per_voxel: surface samples per voxel-face area (voxel_size^2) of an object's
             surface, used to find the voxels the surface passes through.
+        lookalike: build every bookshelf with a cabinet's shape and sizes, in wood colours
+            (:data:`~priors3d.synth.furniture.LOOKALIKES`), so that the two classes differ only in
+            colour. :meth:`to_dict` leaves it out while False, so the stored configuration of the
+            standard presets is the one they had before the option existed.
     """
 
     voxel_size: float = 0.08
@@ -116,6 +121,7 @@ class ScanConfig:
     point_voxel_size: float = 0.04
     label_distance_voxels: float = 1.5
     surface_samples_per_voxel: float = 8.0
+    lookalike: bool = False
 
     def __post_init__(self):
         def positive(name, integer=False, low=0.0):
@@ -136,9 +142,10 @@ class ScanConfig:
         if not (isinstance(self.coverage, Real) and 0 < self.coverage <= 1):
             raise ValueError(f"ScanConfig.coverage={self.coverage!r} must lie in (0, 1]")
         object.__setattr__(self, "coverage", float(self.coverage))
-        if not isinstance(self.noise, (bool, np.bool_)):
-            raise ValueError(f"ScanConfig.noise={self.noise!r} must be True or False")
-        object.__setattr__(self, "noise", bool(self.noise))
+        for name in ("noise", "lookalike"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"ScanConfig.{name}={getattr(self, name)!r} must be True or False")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         size = tuple(self.image_size) if isinstance(self.image_size, (tuple, list)) else ()
         if len(size) != 2 or not all(isinstance(s, Integral) and not isinstance(s, bool) and s >= 8 for s in size):
             raise ValueError(f"ScanConfig.image_size={self.image_size!r} must be (width, height), integers >= 8")
@@ -155,6 +162,8 @@ class ScanConfig:
         d = asdict(self)
         d["image_size"] = list(self.image_size)
         d["room_size_range"] = list(self.room_size_range)
+        if not self.lookalike:
+            del d["lookalike"]
         return d
 
     @classmethod
@@ -172,14 +181,22 @@ class ScanConfig:
         return cls(**data)
 
 
-#: The two standard configurations. ``"compact"``: the synthetic training data (a 6 x 6 x 2.8 m room
+#: The standard configurations. ``"compact"``: the synthetic training data (a 6 x 6 x 2.8 m room
 #: gives a 79 x 79 x 39 grid). ``"tiny"``: a very small, fast scan for tests and ``data_small``.
+#: ``"lookalike"``: compact scans in which bookshelves have the cabinets' shape (``ScanConfig.lookalike``),
+#: for the experiment of docs/3d-sis.md section 7 (does colour help detection when geometry cannot tell
+#: two classes apart?).
 PRESETS = {
     "compact": ScanConfig(voxel_size=0.08, image_size=(192, 144), num_frames=40, margin_voxels=2,
                           room_size_range=(3.0, 6.0), point_frame_stride=4, point_voxel_size=0.04),
     "tiny": ScanConfig(voxel_size=0.12, image_size=(96, 72), num_frames=16, margin_voxels=2,
                        room_size_range=(3.0, 4.5), point_frame_stride=4, point_voxel_size=0.08),
 }
+PRESETS["lookalike"] = replace(PRESETS["compact"], lookalike=True)
+
+
+#: The shapes that ``ScanConfig.lookalike`` gives to classes: every bookshelf is built as a cabinet.
+LOOKALIKE_SHAPES = {"bookshelf": "cabinet"}
 
 
 def scan_grid(spec: SceneSpec, config: ScanConfig) -> VoxelGrid:
@@ -192,13 +209,15 @@ def scan_grid(spec: SceneSpec, config: ScanConfig) -> VoxelGrid:
 
 def sample_scan_room(seed: int, config: ScanConfig, num_objects=(4, 12), classes=None) -> SceneSpec:
     """A room for ``config``: side lengths uniform in ``config.room_size_range`` (drawn from ``seed``),
-    then :func:`~priors3d.synth.rooms.sample_room` with that fixed size and the same seed."""
+    then :func:`~priors3d.synth.rooms.sample_room` with that fixed size and the same seed (and, with
+    ``config.lookalike``, the shapes of :data:`LOOKALIKE_SHAPES`)."""
     if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
         raise ValueError(f"seed={seed!r} must be a non-negative integer")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5CA1E]))
     lo, hi = config.room_size_range
     size = tuple(round(float(s), 3) for s in rng.uniform(lo, hi, 2))
-    return sample_room(int(seed), num_objects, size=size, classes=classes)
+    shapes = LOOKALIKE_SHAPES if config.lookalike else None
+    return sample_room(int(seed), num_objects, size=size, classes=classes, shapes=shapes)
 
 
 def _complete_mask(mesh, grid: VoxelGrid, samples_per_voxel: float, seed: int) -> np.ndarray:

@@ -77,11 +77,12 @@ from .build import PRESETS
 __all__ = ["DEFAULT_COUNTS", "scan_seeds", "parse_counts", "generate_dataset", "format_summary",
            "DatasetMismatchError", "ForeignFolderError", "GenerationInterrupted"]
 
-#: Scans per split for each preset. Compact: the main job's (:data:`~priors3d.data.datasets.DATA_SETTINGS`),
+#: Scans per split for each preset. Compact and lookalike: the main job's (:data:`~priors3d.data.datasets.DATA_SETTINGS`),
 #: about 1.1-1.5 s per scan and core, so its 240 scans take roughly 3 minutes on two cores. Tiny: a few
 #: seconds, for tests and quick runs.
 DEFAULT_COUNTS = {
     "compact": dict(DATA_SETTINGS["full"][1]),
+    "lookalike": dict(DATA_SETTINGS["full"][1]),
     "tiny": {"train": 6, "val": 2, "test": 2},
 }
 THING_NAMES = [c.name for c in CLASSES if c.is_thing]
@@ -334,7 +335,7 @@ def generate_dataset(out_dir, preset: str = "compact", seed: int = 0, counts=Non
 
     Args:
         out_dir: folder to write into (created if needed).
-        preset: a key of :data:`~priors3d.synth.build.PRESETS` (``"compact"`` or ``"tiny"``).
+        preset: a key of :data:`~priors3d.synth.build.PRESETS` (``"compact"``, ``"tiny"`` or ``"lookalike"``).
         seed: non-negative integer; every scan's seeds derive from it (:func:`scan_seeds`).
         counts: scans per split, see :func:`parse_counts`; None = :data:`DEFAULT_COUNTS` of the preset.
         workers: processes that build scans in parallel (>= 1).

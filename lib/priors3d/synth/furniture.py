@@ -72,6 +72,12 @@ brightness offset N(0, 4) plus N(0, 2) per channel:
   shade lighter than the frame.
 - ``display``: housing black, dark grey or silver; the screen near-black glass.
 - ``bathtub``: enamel white, ivory or pale aqua; the basin floor a shade darker.
+
+Lookalikes (:data:`LOOKALIKES`): a piece can be built with *another* class's shape, keeping its own
+class. The one pair is a bookshelf with a cabinet's sizes, body, doors and handles, painted in the
+bookshelf's woods (handles metal); next to the painted cabinets, colour is then the only cue that tells
+the two classes apart (the ``lookalike`` data preset, :data:`priors3d.synth.build.PRESETS`, built for
+the question whether colour helps detection; docs/3d-sis.md section 7).
 """
 
 from __future__ import annotations
@@ -89,6 +95,7 @@ from ..io import check_keys
 
 __all__ = [
     "FurnitureSpec",
+    "LOOKALIKES",
     "SIZE_RANGES",
     "PARAM_RANGES",
     "PALETTES",
@@ -169,6 +176,12 @@ PALETTES: dict[str, dict[str, dict[str, tuple[int, int, int]]]] = {
     "bathtub": {"enamel": {"white": (245, 245, 242), "ivory": (240, 235, 220), "pale_aqua": (215, 235, 235)}},
 }
 
+#: (class, shape) -> palette: the pairs for which a piece of ``class`` may be built with the parts and
+#: sizes of ``shape`` (:attr:`FurnitureSpec.shape`), and the colours (per material of ``shape``) it then wears.
+LOOKALIKES: dict[tuple[str, str], dict[str, dict[str, tuple[int, int, int]]]] = {
+    ("bookshelf", "cabinet"): {"paint": _WOOD, "handle": _METAL},
+}
+
 _SAMPLE_JITTER = 8.0  # std of the per-instance colour jitter (0..255 units)
 _PART_JITTER = 4.0  # std of the per-part colour jitter
 _HANDLE_PROUD = 0.025  # how far cabinet handles stand out of the doors, metres
@@ -191,6 +204,10 @@ class FurnitureSpec:
         position: (x, y) of the footprint's centre in the world, metres.
         z_offset: height of the piece's bottom above the floor, metres (0 = on the floor).
         seed: seeds the per-part colour jitter and the layout of details (books on a bookshelf).
+        shape: None (the piece has its own class's shape), or the class whose parts and parameters
+            build it, a pair of :data:`LOOKALIKES` (a bookshelf shaped as a cabinet). Its semantic
+            class stays ``class_name``. Omitted from :meth:`to_dict` when None, so the rooms of every
+            dataset made before lookalikes existed read back unchanged.
     """
 
     class_name: str
@@ -200,9 +217,11 @@ class FurnitureSpec:
     position: tuple[float, float] = (0.0, 0.0)
     z_offset: float = 0.0
     seed: int = 0
+    shape: str | None = None
 
     def __post_init__(self):
         _check_class_name(self.class_name)
+        _check_shape(self.class_name, self.shape)
         q = self.rotation_quarter_turns
         if isinstance(q, bool) or not isinstance(q, numbers.Integral) or not 0 <= q <= 3:
             raise ValueError(f"rotation_quarter_turns={q!r} must be an integer in 0..3")
@@ -225,7 +244,7 @@ class FurnitureSpec:
     # -- geometry of the box, without building the mesh
     def size(self) -> tuple[float, float, float]:
         """World extent (sx, sy, sz) in metres: width and depth swap for odd quarter turns."""
-        w, d, h = _need(self.params, self.class_name, "width", "depth", "height")
+        w, d, h = _need(self.params, self.built_as, "width", "depth", "height")
         return (d, w, h) if self.rotation_quarter_turns % 2 else (w, d, h)
 
     def box(self) -> tuple[float, float, float, float, float, float]:
@@ -239,6 +258,11 @@ class FurnitureSpec:
         """World footprint on the floor (xmin, ymin, xmax, ymax) in metres, for placement."""
         x0, y0, _, x1, y1, _ = self.box()
         return (x0, y0, x1, y1)
+
+    @property
+    def built_as(self) -> str:
+        """The class whose builder and parameters make the mesh: ``shape``, else ``class_name``."""
+        return self.shape or self.class_name
 
     @property
     def semantic_id(self) -> int:
@@ -256,12 +280,14 @@ class FurnitureSpec:
             "position": [float(self.position[0]), float(self.position[1])],
             "z_offset": float(self.z_offset),
             "seed": int(self.seed),
+            **({"shape": self.shape} if self.shape is not None else {}),
         }
 
     @classmethod
     def from_dict(cls, data: dict) -> FurnitureSpec:
         """Inverse of :meth:`to_dict`; raises ValueError naming a missing or unknown key."""
-        check_keys(data, {"class_name", "params", "colors", "rotation_quarter_turns", "position", "z_offset", "seed"})
+        keys = {"class_name", "params", "colors", "rotation_quarter_turns", "position", "z_offset", "seed"}
+        check_keys(data, keys | ({"shape"} & set(data) if isinstance(data, dict) else set()))
         return cls(
             class_name=data["class_name"],
             params=dict(data["params"]),
@@ -270,6 +296,7 @@ class FurnitureSpec:
             position=tuple(data["position"]),
             z_offset=data["z_offset"],
             seed=data["seed"],
+            shape=data.get("shape"),
         )
 
 
@@ -285,6 +312,13 @@ def _check_class_name(name) -> str:
     if name not in THING_NAMES:
         raise ValueError(f"class_name={name!r} is not a furniture class; expected one of {list(THING_NAMES)}")
     return name
+
+
+def _check_shape(class_name: str, shape) -> None:
+    if shape is not None and (class_name, shape) not in LOOKALIKES:
+        pairs = [f"{c} as {s}" for c, s in LOOKALIKES]
+        raise ValueError(f"shape={shape!r} for a {class_name}: expected None or a lookalike pair of LOOKALIKES "
+                         f"({', '.join(pairs)})")
 
 
 # --- sampling --------------------------------------------------------------------------------------------
@@ -305,6 +339,7 @@ def sample_furniture(
     position=(0.0, 0.0),
     rotation_quarter_turns: int = 0,
     z_offset: float = 0.0,
+    shape: str | None = None,
 ) -> FurnitureSpec:
     """Draw one piece of furniture of ``class_name``: dimensions from :data:`PARAM_RANGES`, colours
     from :data:`PALETTES` and a seed for its details (module docstring).
@@ -315,6 +350,9 @@ def sample_furniture(
     Args:
         class_name: one of :data:`priors3d.classes.THING_NAMES`.
         rng: a ``numpy.random.Generator`` (e.g. ``np.random.default_rng(seed)``); it is advanced.
+        shape: None, or the class whose parameters and parts build the piece (a pair of
+            :data:`LOOKALIKES`, e.g. ``"cabinet"`` for a bookshelf); its colours then come from that
+            pair's palette.
     Returns:
         a :class:`FurnitureSpec`; build it with :func:`build_furniture`.
     Raises:
@@ -322,27 +360,29 @@ def sample_furniture(
         TypeError: ``rng`` is not a ``numpy.random.Generator``.
     """
     _check_class_name(class_name)
+    _check_shape(class_name, shape)
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    params = {key: _uniform(rng, class_name, key) for key in PARAM_RANGES[class_name]}
-    pal = PALETTES[class_name]
+    built_as = shape or class_name
+    params = {key: _uniform(rng, built_as, key) for key in PARAM_RANGES[built_as]}
+    pal = PALETTES[class_name] if shape is None else LOOKALIKES[class_name, shape]
     colors = {material: _pick_color(rng, pal[material]) for material in sorted(pal)}
-    if class_name == "table":
+    if built_as == "table":
         params["num_planks"] = int(rng.integers(3, 7))
-    elif class_name == "sofa":
+    elif built_as == "sofa":
         params["num_cushions"] = 3 if params["width"] > 1.9 else 2
-    elif class_name == "bookshelf":
+    elif built_as == "bookshelf":
         inner = params["height"] - 4 * params["board_thickness"]
         params["num_compartments"] = int(np.clip(round(inner / params["shelf_spacing"]), 3, 6))
-    elif class_name == "cabinet":
+    elif built_as == "cabinet":
         params["num_doors"] = 1 if params["width"] < 0.6 else 2
-    elif class_name == "display":
+    elif built_as == "display":
         params["screen_height"] = params["width"] * params.pop("screen_aspect")
         params["height"] = params["base_thickness"] + params["stand_height"] + params["screen_height"]
-    elif class_name == "trashbin":
+    elif built_as == "trashbin":
         params["depth"] = params["width"]
     seed = int(rng.integers(0, 2**31 - 1))
-    return FurnitureSpec(class_name, params, colors, rotation_quarter_turns, tuple(position), z_offset, seed)
+    return FurnitureSpec(class_name, params, colors, rotation_quarter_turns, tuple(position), z_offset, seed, shape)
 
 
 # --- primitives (local frame) ------------------------------------------------------------------------------
@@ -581,13 +621,13 @@ def build_furniture_parts(spec: FurnitureSpec) -> list[tuple[str, trimesh.Trimes
         raise TypeError(f"spec must be a FurnitureSpec, got {type(spec).__name__}")
     _check_class_name(spec.class_name)
     colors = {}
-    for material in _MATERIALS[spec.class_name]:
+    for material in _MATERIALS[spec.built_as]:
         rgb = spec.colors.get(material)
         if rgb is None or np.shape(rgb) != (3,):
-            raise ValueError(f"colours[{material!r}] of a {spec.class_name} must be an RGB triple; got {rgb!r}")
+            raise ValueError(f"colours[{material!r}] of a {spec.built_as} must be an RGB triple; got {rgb!r}")
         colors[material] = [float(v) for v in rgb]
     parts = _Parts(np.random.default_rng(spec.seed))
-    _BUILDERS[spec.class_name](spec.params, colors, parts)
+    _BUILDERS[spec.built_as](spec.params, colors, parts)
     transform = _world_transform(spec)
     for _, mesh in parts.items:
         mesh.apply_transform(transform)

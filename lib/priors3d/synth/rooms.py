@@ -74,7 +74,7 @@ import trimesh
 from ..classes import THING_NAMES, class_by_name
 from ..io import check_keys
 from ..validation import check_in_range, check_positive
-from .furniture import FurnitureSpec, build_furniture, sample_furniture
+from .furniture import LOOKALIKES, FurnitureSpec, build_furniture, sample_furniture
 
 __all__ = [
     "SceneObject",
@@ -482,7 +482,7 @@ def _sample_color(rng, palette: dict) -> tuple[int, int, int]:
     return tuple(int(c) for c in np.clip(np.rint(base + rng.normal(0.0, _COLOR_JITTER, 3)), 0, 255))
 
 
-def _try_room(rng, n: int, size, height, leads: list, weights: np.ndarray, classes: set):
+def _try_room(rng, n: int, size, height, leads: list, weights: np.ndarray, classes: set, shapes: dict):
     """One attempt at a room of exactly ``n`` objects; None when it falls short."""
     if size is None:
         size = (float(rng.uniform(*ROOM_SIZE_RANGE)), float(rng.uniform(*ROOM_SIZE_RANGE)))
@@ -495,7 +495,7 @@ def _try_room(rng, n: int, size, height, leads: list, weights: np.ndarray, class
         if failures > MAX_GROUP_FAILURES:
             return None
         lead = leads[int(rng.choice(len(leads), p=weights))]
-        spec = sample_furniture(lead, rng)
+        spec = sample_furniture(lead, rng, shape=shapes.get(lead))
         group += 1
         if lead in WALL_CLASSES:
             placed = _place_against_wall(spec, layout, rng, group)
@@ -535,7 +535,7 @@ def _check_num_objects(num_objects) -> tuple[int, int]:
     return int(num_objects[0]), int(num_objects[1])
 
 
-def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=None,
+def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=None, shapes=None,
                 max_attempts: int = 20) -> SceneSpec:
     """Draw a furnished rectangular room by the rules of the module docstring.
 
@@ -547,6 +547,10 @@ def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=No
         height: optional fixed wall height in :data:`WALL_HEIGHT_RANGE`; drawn otherwise.
         classes: optional subset of :data:`priors3d.classes.THING_NAMES` allowed in the room; chairs and
             displays need ``"table"`` too. Default: all eight.
+        shapes: optional ``{class: shape}``: every piece of that class is built with the shape's parts
+            and sizes (:data:`~priors3d.synth.furniture.LOOKALIKES` lists the pairs, e.g.
+            ``{"bookshelf": "cabinet"}``). The random stream then differs, so the same seed gives
+            another room than without ``shapes``.
         max_attempts: how many times a room that falls short of N is drawn again.
     Returns:
         a :class:`SceneSpec` with N objects; build it with :func:`build_room`.
@@ -579,6 +583,10 @@ def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=No
         if classes & {"chair", "display"} and "table" not in classes:
             raise ValueError(f"classes={sorted(classes)!r}: chairs and displays are only placed with tables; "
                              "expected 'table' among them")
+    shapes = {} if shapes is None else shapes
+    if not isinstance(shapes, dict) or not all((c, v) in LOOKALIKES for c, v in shapes.items()):
+        raise ValueError(f"shapes={shapes!r} must be a dict {{class: shape}} of lookalike pairs; expected pairs "
+                         f"of {[f'{c}: {v}' for c, v in LOOKALIKES]}")
     if isinstance(max_attempts, bool) or not isinstance(max_attempts, numbers.Integral) or max_attempts < 1:
         raise ValueError(f"max_attempts={max_attempts!r} must be a positive integer")
     leads = [c for c in GROUP_WEIGHTS if c in classes]
@@ -588,7 +596,7 @@ def sample_room(seed, num_objects=(4, 12), *, size=None, height=None, classes=No
     rng = np.random.default_rng(seed)
     n = int(rng.integers(lo, hi + 1))
     for _ in range(int(max_attempts)):
-        room = _try_room(rng, n, size, height, leads, weights, classes)
+        room = _try_room(rng, n, size, height, leads, weights, classes, shapes)
         if room is not None:
             room.seed = seed
             return room
