@@ -1,6 +1,7 @@
 """RevealNet's decoupled baselines: the scene and shape completion networks, their crops and training, and the
 SC + IS / IS + SC pipelines scored beside RevealNet and 3D-SIS."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -134,5 +135,16 @@ def test_train_and_score_the_baselines_beside_revealnet_and_3d_sis(tmp_path):
     assert list(results) == ["3D-SIS", "SC + IS", "IS + SC", "no-color"]
     tables = (tmp_path / "eval" / "revealnet_tables.md").read_text()
     assert "| SC + IS |" in tables and "| IS + SC |" in tables and "Figure 4.5" in tables
+    # a second seed of 3D-SIS gives its baselines a second run too (their completion networks train once)
+    sis_train.train_sis(SAMPLE, tmp_path, variant="geo", seed=1, progress=False,
+                        recipe=sis_train.SISRecipe(steps=(1, 1, 1), batch_size=1))
+    rn_train.train_revealnet(SAMPLE, tmp_path, variant="no-color", seed=1, progress=False, limit_scans=1,
+                             recipe=rn_train.RevealNetRecipe(steps=(1,), batch_size=1, lr_decay_steps=0))
+    results = rn_train.evaluate_revealnet_variants(SAMPLE, tmp_path, tmp_path / "eval", ("no-color",), split="val",
+                                                   progress=False, sis_variant="geo", seeds=(0, 1), limit_scans=1)
+    assert list(results) == ["3D-SIS", "SC + IS", "IS + SC", "3D-SIS seed 1", "SC + IS seed 1", "IS + SC seed 1",
+                             "no-color", "no-color seed 1"]
+    metrics = json.loads((tmp_path / "eval" / "revealnet_metrics.json").read_text())
+    assert metrics["3D-SIS seed 1"]["variant"] == "geo" and metrics["seeds"]["IS + SC"]["runs"] == 2
     with pytest.raises(ValueError, match="network='volume'"):
         compl.checkpoint_path(tmp_path, "volume")

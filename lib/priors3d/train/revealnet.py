@@ -164,7 +164,9 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     ``sis_variant``: the trained 3D-SIS variant (``models_dir/sis_<variant>.pt``) scored on the same scans as the
     row "3D-SIS" when its checkpoint exists (its masks are the observed surface only), with the decoupled
     baselines "SC + IS" and "IS + SC" built on it whose networks ``models_dir`` holds
-    (:func:`~priors3d.train.completion.decoupled_baselines`); None: no such rows.
+    (:func:`~priors3d.train.completion.decoupled_baselines`); None: no such rows. These rows take each of
+    ``seeds`` whose 3D-SIS checkpoint exists ("3D-SIS seed 1", "IS + SC seed 1", ...): the baselines' completion
+    networks train once, so their spread is that of the 3D-SIS they are built on.
     ``seeds``: the training seeds of each variant to score (``train revealnet --seed k``), rows named by
     :func:`~priors3d.eval.detection.run_name` ("revealnet", "revealnet seed 1", ...); with several, the metrics
     hold each variant's mean and spread (``seeds``), the tables a row per variant's mean (spread), and the
@@ -179,10 +181,14 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     scans = load_split(data_dir, split, limit=limit_scans)
     enet = models_dir / "enet.pt"
     results = {}
-    if sis_variant is not None and sis_checkpoint_path(models_dir, sis_variant).exists():
-        sis = load_sis(sis_checkpoint_path(models_dir, sis_variant), enet_path=enet, device=device)
-        results["3D-SIS"] = evaluate_completion(sis, scans, progress=progress, desc=f"evaluate 3D-SIS {sis_variant}")
-        for name, baseline in decoupled_baselines(models_dir, sis, device).items():
+    sis_seeds = [] if sis_variant is None else [k for k in seeds
+                                                if sis_checkpoint_path(models_dir, sis_variant, k).exists()]
+    for seed in sis_seeds:
+        sis = load_sis(sis_checkpoint_path(models_dir, sis_variant, seed), enet_path=enet, device=device)
+        name = run_name("3D-SIS", seed)
+        results[name] = evaluate_completion(sis, scans, progress=progress, desc=f"evaluate {name} {sis_variant}")
+        for baseline_name, baseline in decoupled_baselines(models_dir, sis, device).items():
+            name = run_name(baseline_name, seed)
             results[name] = evaluate_completion(baseline, scans, progress=progress, desc=f"evaluate {name}")
     for variant, seed in ((v, k) for v in variants for k in seeds):
         name = run_name(variant, seed)
@@ -195,8 +201,8 @@ def evaluate_revealnet_variants(data_dir, models_dir, out_dir, variants=tuple(VA
     metrics = {v: {k: (r[k].to_dict() if r[k] is not None else None) for k in TABLES}
                | {"by_completeness": r["by_completeness"], "seconds_per_scan": r["seconds_per_scan"],
                   "scans": r["scans"]} for v, r in results.items()}
-    if "3D-SIS" in metrics:
-        metrics["3D-SIS"]["variant"] = sis_variant
+    for seed in sis_seeds:
+        metrics[run_name("3D-SIS", seed)]["variant"] = sis_variant
     summary = seed_summary(results, TABLES)
     if len(seeds) > 1:
         metrics["seeds"] = summary
