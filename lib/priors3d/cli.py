@@ -330,11 +330,22 @@ def _report(*lines) -> None:
             print(line)
 
 
+def _variant_names(value: str, known) -> list[str]:
+    """``--variant``: "all" -> every name of ``known``, else a comma-separated list of them; raises ValueError
+    naming the unknown ones before anything runs."""
+    names = list(known) if value == "all" else value.split(",")
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"--variant={value!r}: unknown {unknown}; expected 'all' or a comma-separated list of "
+                         f"{list(known)}")
+    return names
+
+
 def _train_variants(args, label: str, stages, recipes: dict, variants: dict, train, stage_times: bool) -> int:
     """``train sis`` / ``train revealnet``: each of ``--variant`` (or all) with ``--preset``'s recipe."""
-    names = list(variants) if args.variant == "all" else [args.variant]
     enet = Path(args.enet) if args.enet else Path(args.out) / "enet.pt"
     try:
+        names = _variant_names(args.variant, variants)
         if args.preset not in recipes:
             raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(recipes)}")
         recipe = recipes[args.preset]
@@ -417,8 +428,8 @@ def _train_csc(args) -> int:
 def _eval_csc(args) -> int:
     from .train.csc import RECIPES, VARIANTS, evaluate_pretraining, readout_tables
 
-    variants = list(VARIANTS) if args.variant == "all" else args.variant.split(",")
-    try:  # evaluate_pretraining names an unknown variant
+    try:
+        variants = _variant_names(args.variant, VARIANTS)
         if args.preset not in RECIPES:
             raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
         results = evaluate_pretraining(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),
@@ -437,8 +448,8 @@ def _eval_csc(args) -> int:
 def _eval_sis(args) -> int:
     from .train.sis import VARIANTS, evaluate_variants
 
-    variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
+        variants = _variant_names(args.variant, VARIANTS)
         results = evaluate_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
                                     progress=not args.no_progress, device=_device(args.device),
                                     seeds=tuple(args.seeds))
@@ -458,8 +469,8 @@ def _eval_revealnet(args) -> int:
     from .io import read_json
     from .train.revealnet import VARIANTS, claims_table, evaluate_revealnet_variants
 
-    variants = list(VARIANTS) if args.variant == "all" else [args.variant]
     try:
+        variants = _variant_names(args.variant, VARIANTS)
         results = evaluate_revealnet_variants(_data_dir(args), args.models, args.out, variants, split=args.split,
                                               progress=not args.no_progress, seeds=tuple(args.seeds),
                                               device=_device(args.device))
@@ -532,7 +543,7 @@ def _detector_eval_arguments(parser, model: str, out: str, writes: str) -> None:
     parser.add_argument("--data-dir", default=None, help=f"dataset folder (default as for train {model})")
     parser.add_argument("--models", default="results/models", help=f"folder with {model}_<variant>.pt and enet.pt")
     parser.add_argument("--out", default=out, help=f"folder for {writes}")
-    parser.add_argument("--variant", default="all")
+    parser.add_argument("--variant", default="all", help="'all' or a comma-separated list of variants")
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
@@ -649,12 +660,14 @@ def build_parser() -> argparse.ArgumentParser:
     enet.set_defaults(run=_train_enet)
 
     sis = train_sub.add_parser("sis", help="train 3D-SIS (Section 3.6: RPN, then classifier, then masks)")
-    _detector_training_arguments(sis, "sis", "geo, geo+1view, geo+3views, geo+5views or all", "all",
+    _detector_training_arguments(sis, "sis", "geo, geo+1view, geo+3views, geo+5views, a comma-separated list of them, "
+                                 "or all", "all",
                                  "steps per stage as RPN,CLASSIFIER,MASK, one per stage (default: the preset's, see "
                                  "priors3d.train.sis.RECIPES; the preset's last lr_decay_steps steps run at lr / 10)")
     sis.set_defaults(run=_train_sis)
     reveal = train_sub.add_parser("revealnet", help="train RevealNet (Section 4.5: jointly, end to end)")
-    _detector_training_arguments(reveal, "revealnet", "revealnet, no-color, no-proxy, no-compl or all", "revealnet",
+    _detector_training_arguments(reveal, "revealnet", "revealnet, no-color, no-proxy, no-compl, a comma-separated "
+                                 "list of them, or all", "revealnet",
                                  "steps of the one joint stage (default: the preset's, see "
                                  "priors3d.train.revealnet.RECIPES)")
     reveal.set_defaults(run=_train_revealnet)

@@ -452,6 +452,25 @@ def test_evaluate_sis_on_ground_truth_like_predictions(scans):
         assert np.allclose(table.mean, 1.0)
 
 
+def test_cli_variant_lists(tmp_path, capsys):
+    from priors3d.cli import main
+
+    base = ["--data-dir", str(SAMPLE), "--no-progress"]
+    assert main(["train", "sis", *base, "--out", str(tmp_path), "--variant", "geo,lamp", "--steps", "1,1,1"]) == 2
+    assert "--variant='geo,lamp': unknown ['lamp']" in capsys.readouterr().err
+    assert not (tmp_path / "sis_geo.pt").exists()  # checked before any training starts
+    assert main(["train", "enet", *base, "--out", str(tmp_path), "--steps", "1", "--batch-size", "2"]) == 0
+    assert main(["train", "sis", *base, "--out", str(tmp_path), "--variant", "geo,geo+1view", "--steps", "1,1,1"]) == 0
+    assert (tmp_path / "sis_geo.pt").exists() and (tmp_path / "sis_geo+1view.pt").exists()
+    assert main(["eval", "sis", *base, "--models", str(tmp_path), "--out", str(tmp_path / "eval"), "--split", "val",
+                 "--variant", "geo+1view,geo"]) == 0
+    tables = (tmp_path / "eval" / "sis_tables.md").read_text()
+    assert "| geo+1view |" in tables and "| geo |" in tables and "| geo+3views |" not in tables
+    assert main(["eval", "sis", *base, "--models", str(tmp_path), "--out", str(tmp_path / "eval"), "--split", "val",
+                 "--variant", "geo,geo+9views"]) == 2
+    assert "geo+9views" in capsys.readouterr().err
+
+
 def test_cli_train_sis_steps_option(tmp_path, capsys):
     from priors3d.cli import main
 
