@@ -633,7 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
     sample.set_defaults(run=_make_sample)
 
     data = sub.add_parser("make-data", help="generate a synthetic train/val/test dataset")
-    data.add_argument("--preset", default="compact", help="compact (training data), tiny (tests) or lookalike (compact with bookshelves shaped as cabinets)")
+    data.add_argument("--preset", default="compact", help="compact (training data), tiny (tests) or lookalike "
+                                                         "(compact with bookshelves shaped as cabinets)")
     data.add_argument("--out", required=True, help="folder to write the scans and dataset.json into")
     data.add_argument("--seed", type=int, default=0)
     data.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
