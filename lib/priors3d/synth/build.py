@@ -68,6 +68,7 @@ from ..data.scan import Scan
 from ..fusion import TSDFVolume
 from ..geometry import VoxelGrid, frame_point_clouds
 from ..representations import mesh_to_occupancy, sample_surface
+from .furniture import LOOKALIKES
 from .rooms import ROOM_SIZE_RANGE, SceneSpec, build_room, sample_room
 from .scanner import DepthNoise, kinect_intrinsics, scan_trajectory, scene_from_objects
 
@@ -195,8 +196,9 @@ PRESETS = {
 PRESETS["lookalike"] = replace(PRESETS["compact"], lookalike=True)
 
 
-#: The shapes that ``ScanConfig.lookalike`` gives to classes: every bookshelf is built as a cabinet.
-LOOKALIKE_SHAPES = {"bookshelf": "cabinet"}
+#: The shapes that ``ScanConfig.lookalike`` gives to classes: every pair of
+#: :data:`~priors3d.synth.furniture.LOOKALIKES` (a bookshelf built as a cabinet).
+LOOKALIKE_SHAPES = {class_name: shape for class_name, shape in LOOKALIKES}
 
 
 def scan_grid(spec: SceneSpec, config: ScanConfig) -> VoxelGrid:
