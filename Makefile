@@ -8,8 +8,9 @@ KERNEL := priors3d
 STAMP := $(VENV)/.priors3d-installed
 RESULTS ?= results
 SEEDS ?= 1
+LOOKALIKE_SEEDS ?= 2
 
-.PHONY: setup check test unit notebooks nbval reproduce lab student bench bench-deps clean-results system-libs kernel
+.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike lab student bench bench-deps clean-results system-libs kernel
 
 setup: system-libs $(STAMP) kernel
 
@@ -64,6 +65,10 @@ nbval: setup
 # The main job: the whole pipeline, resumable (a second run skips finished, valid steps).
 reproduce: setup bench-deps
 	$(PY) -m priors3d reproduce --out $(RESULTS) --seeds $(SEEDS)
+
+# Colour against geometry where geometry cannot name the class (docs/3d-sis.md §7), outside the main job.
+reproduce-lookalike: setup
+	$(PY) -m priors3d reproduce --experiment lookalike --out $(RESULTS)/lookalike --seeds $(LOOKALIKE_SEEDS)
 
 # spconv, for the sparse-convolution benchmark only (pyproject's "bench" extra); without it the benchmark
 # times priors3d alone.

@@ -188,7 +188,7 @@ def _reproduce(args) -> int:
 
     try:
         return reproduce(Path(args.out), quick=args.quick, force=args.force, data_dir=args.data_dir, seeds=args.seeds,
-                         jobs=args.jobs)
+                         jobs=args.jobs, experiment=args.experiment)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -619,6 +619,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--jobs", type=int, default=None,
                      help="notebooks executed at once, each with cores/JOBS torch threads (default: the cores, "
                           "at most 2; 1 runs every step after the other)")
+    rep.add_argument("--experiment", default="main",
+                     help="main (the main job; default) or lookalike (bookshelves built as cabinets: geo against "
+                          "geo+5views, docs/3d-sis.md §7)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from .data.datasets import DATA_SEED, DATA_SETTINGS, DATASET_FILE, SPLITS, default_data_dir
+from .data.datasets import DATA_SEED, DATA_SETTINGS, DATASET_FILE, SPLITS, cache_data_dir, default_data_dir
 from .io import atomic_write_text, read_json, write_json
 from .validation import check_int
 
@@ -139,11 +139,17 @@ def _bench_step(out: Path, quick: bool) -> Step:
 SOURCE_DIGEST_FILE = ".source_digest"
 
 
-def _data_step(out: Path, quick: bool, data_dir: Path | None = None) -> Step:
+def _data_step(out: Path, quick: bool, data_dir: Path | None = None, preset: str | None = None) -> Step:
+    """``make-data`` of the main job's dataset (:data:`DATA_SETTINGS`), or of another ``preset`` with the
+    main job's counts (QUICK: its QUICK counts) into ``data_dir`` or :func:`cache_data_dir`."""
     from .synth.build import PRESETS
 
-    preset, counts = DATA_SETTINGS["quick" if quick else "full"]
-    data_dir = Path(data_dir).expanduser() if data_dir is not None else default_data_dir(quick)
+    main_preset, counts = DATA_SETTINGS["quick" if quick else "full"]
+    if preset is None:
+        preset = main_preset
+        data_dir = Path(data_dir).expanduser() if data_dir is not None else default_data_dir(quick)
+    else:
+        data_dir = Path(data_dir).expanduser() if data_dir is not None else cache_data_dir(preset)
     record = data_dir / DATASET_FILE
     settings = {"preset": preset, "config": PRESETS[preset].to_dict(), "seed": DATA_SEED, "counts": counts}
 
@@ -258,13 +264,49 @@ def _training_jobs(seed: int) -> list[tuple]:
             if model != "completion" or seed == 0]
 
 
+def _enet_step(models: Path, data_dir: Path, quick: bool) -> Step:
+    """``train enet`` (QUICK: 3 steps of 4 frames) into ``models/enet.pt``."""
+    recipe, steps = ("quick", 3) if quick else ("compact", None)
+
+    def run(resume: bool):
+        from .train.enet import train_enet
+
+        kwargs = {} if steps is None else {"steps": steps, "batch_size": 4}
+        train_enet(data_dir, models, resume=resume, overwrite=not resume, progress=False, **kwargs)
+
+    return Step("train enet", [{"recipe": recipe, "steps": steps}], [models / "enet.pt"], run)
+
+
+def _training_step(jobs: list, seed: int, data_dir: Path, models: Path, recipe: str) -> Step:
+    """The step ``train models[ seed K]`` that runs ``jobs`` (:func:`_train_jobs`) in one pool."""
+    from .train.completion import checkpoint_path as completion_checkpoint
+
+    label = _seed_label(seed)
+    outputs = [completion_checkpoint(models, n) if m == "completion" else _checkpoint(m, models, n, k)
+               for m, n, k in jobs]
+    return Step(f"train models{label}", [{"recipe": recipe, "jobs": [list(j) for j in jobs],
+                                          "parallel": PARALLEL_TRAININGS}], outputs,
+                lambda resume: _train_jobs(jobs, data_dir, models, recipe, resume, f"models{label}"))
+
+
+def _eval_sis_step(data_dir: Path, models: Path, sis_out: Path, variants: tuple, seeds: list, recipe: str) -> Step:
+    """``eval sis`` of ``variants`` over ``seeds`` into ``sis_out`` (its metrics JSON and tables)."""
+
+    def run(resume: bool):
+        from .train.sis import evaluate_variants
+
+        evaluate_variants(data_dir, models, sis_out, variants, progress=False, seeds=seeds)
+
+    return Step("eval sis", [{"recipe": recipe, "seeds": len(seeds), "variants": list(variants)}],
+                [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"], run)
+
+
 def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
     """Train the 2D encoder; train every 3D-SIS variant (Chapter 3's tables), every RevealNet variant with the
     baselines' networks (Chapter 4's) and PointContrast and CSC (Chapter 5's) with seeds 0 .. ``seeds`` - 1,
     one training step per seed that runs all its trainings in one pool (so that asking for more seeds later
     keeps the runs already done), and evaluate each model over all its seeds (mean and spread per row when
     ``seeds`` > 1)."""
-    from .train.completion import checkpoint_path as completion_checkpoint
     from .train.completion import NETWORKS
     from .train.csc import RECIPES as CSC_RECIPES
     from .train.revealnet import VARIANTS as REVEALNET_VARIANTS
@@ -274,27 +316,7 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: in
     data_dir = Path(data_dir) if data_dir is not None else default_data_dir(quick)
     models, sis_out, revealnet_out, csc_out = out / "models", out / "sis", out / "revealnet", out / "csc"
     recipe = "quick" if quick else "compact"
-    enet_steps = 3 if quick else None
     seed_list = list(range(seeds))
-
-    def train_enet_step(resume: bool):
-        from .train.enet import train_enet
-
-        kwargs = {} if enet_steps is None else {"steps": enet_steps, "batch_size": 4}
-        train_enet(data_dir, models, resume=resume, overwrite=not resume, progress=False, **kwargs)
-
-    def training(seed: int) -> Step:
-        jobs, label = _training_jobs(seed), _seed_label(seed)
-        outputs = [completion_checkpoint(models, n) if m == "completion" else _checkpoint(m, models, n, k)
-                   for m, n, k in jobs]
-        return Step(f"train models{label}", [{"recipe": recipe, "jobs": [list(j) for j in jobs],
-                                              "parallel": PARALLEL_TRAININGS}], outputs,
-                    lambda resume: _train_jobs(jobs, data_dir, models, recipe, resume, f"models{label}"))
-
-    def eval_sis_step(resume: bool):
-        from .train.sis import evaluate_variants
-
-        evaluate_variants(data_dir, models, sis_out, tuple(VARIANTS), progress=False, seeds=seed_list)
 
     def eval_revealnet_step(resume: bool):
         from .train.revealnet import evaluate_revealnet_variants
@@ -311,10 +333,9 @@ def _model_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: in
     trained = {(m, n) for m, n in TRAINING_MINUTES}
     assert trained == ({("sis", v) for v in VARIANTS} | {("revealnet", v) for v in REVEALNET_VARIANTS}
                        | {("csc", v) for v in CSC_VARIANTS} | {("completion", n) for n in NETWORKS})
-    steps = [Step("train enet", [{"recipe": recipe, "steps": enet_steps}], [models / "enet.pt"], train_enet_step)]
-    steps += [training(k) for k in seed_list]
-    steps.append(Step("eval sis", [{"recipe": recipe, "seeds": seeds}],
-                      [sis_out / "sis_metrics.json", sis_out / "sis_tables.md"], eval_sis_step))
+    steps = [_enet_step(models, data_dir, quick)]
+    steps += [_training_step(_training_jobs(k), k, data_dir, models, recipe) for k in seed_list]
+    steps.append(_eval_sis_step(data_dir, models, sis_out, tuple(VARIANTS), seed_list, recipe))
     steps.append(Step("eval revealnet", [{"recipe": recipe, "seeds": seeds}],
                       [revealnet_out / name for name in ("revealnet_metrics.json", "revealnet_claims.json",
                                                          "revealnet_tables.md")], eval_revealnet_step))
@@ -336,7 +357,46 @@ def _benchmark_step(name: str, out: Path, settings: dict, data_dir: Path | None)
     return Step(f"bench {name}", [settings], [result], run)
 
 
-def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+#: The 3D-SIS variants of ``reproduce --experiment lookalike``, longest training first: Chapter 3's comparison
+#: of geometry alone with geometry and five views.
+LOOKALIKE_VARIANTS = ("geo+5views", "geo")
+#: Chunks drawn for the lookalike experiment's measure of how much of its objects a chunk's frames see.
+COVERAGE_CHUNKS = 120
+
+
+def _lookalike_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+    """``reproduce --experiment lookalike`` (docs/3d-sis.md §7): the lookalike dataset (bookshelves built as
+    cabinets), its 2D encoder, geo and geo+5views with seeds 0 .. ``seeds`` - 1 (main recipe), their
+    evaluation, and how much of its objects a training chunk's 1, 3 and 5 frames see."""
+    check_int("seeds", seeds, 1)
+    data = _data_step(out, quick, data_dir, preset="lookalike")
+    data_dir = data.outputs[0].parent
+    models, recipe, coverage = out / "models", "quick" if quick else "compact", out / "chunk_coverage.json"
+    seed_list = list(range(seeds))
+
+    def coverage_step(resume: bool):
+        from .data.datasets import load_split
+        from .data.prepare import chunk_view_coverage
+
+        write_json(coverage, chunk_view_coverage(load_split(data_dir, "train"), chunks=COVERAGE_CHUNKS))
+
+    steps = [data, _enet_step(models, data_dir, quick)]
+    steps += [_training_step([("sis", v, k) for v in LOOKALIKE_VARIANTS], k, data_dir, models, recipe)
+              for k in seed_list]
+    steps.append(_eval_sis_step(data_dir, models, out / "sis", tuple(reversed(LOOKALIKE_VARIANTS)), seed_list,
+                                recipe))
+    steps.append(Step("chunk coverage", [{"chunks": COVERAGE_CHUNKS}], [coverage], coverage_step))
+    return steps
+
+
+#: What ``reproduce --experiment NAME`` runs: the main job, or an experiment outside it.
+EXPERIMENTS = ("main", "lookalike")
+
+
+def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1, experiment: str = "main"
+           ) -> list[Step]:
+    if experiment == "lookalike":
+        return _lookalike_steps(out, quick, data_dir, seeds)
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir, seeds)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
@@ -371,13 +431,14 @@ def _groups(steps: list[Step]) -> list[list[Step]]:
 
 
 def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None, seeds: int = 1,
-              jobs: int | None = None) -> int:
+              jobs: int | None = None, experiment: str = "main") -> int:
     """Run the pipeline into ``out``; returns 0 when every step succeeded, 1 otherwise.
 
     ``data_dir``: where the make-data step writes the dataset (None: :func:`default_data_dir`). ``seeds``: train
     every model with seeds 0 .. seeds - 1 (the tables then give each row's mean and spread). ``jobs``: how many
     concurrent steps (the notebooks) run at once, each with ``cores // jobs`` torch threads (None: the
-    machine's cores, at most :data:`PARALLEL_TRAININGS`; 1 runs every step after the other)."""
+    machine's cores, at most :data:`PARALLEL_TRAININGS`; 1 runs every step after the other). ``experiment``:
+    one of :data:`EXPERIMENTS`, "main" (the main job) or "lookalike" (:func:`_lookalike_steps`)."""
     from concurrent.futures import ThreadPoolExecutor
     from threading import Lock
 
@@ -385,13 +446,15 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
 
     cores = os.cpu_count() or 1
     jobs = min(cores, PARALLEL_TRAININGS) if jobs is None else check_int("jobs", jobs, 1)
+    if experiment not in EXPERIMENTS:
+        raise ValueError(f"experiment={experiment!r} is not an experiment; expected one of {EXPERIMENTS}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "steps.json"
     state = read_json(state_path, default={})
     library = _library_digest()
     failures = []
-    steps = _steps(out, quick, data_dir, seeds)
+    steps = _steps(out, quick, data_dir, seeds, experiment)
     bar = tqdm(total=len(steps), desc="reproduce", unit="step")
     lock = Lock()  # guards state, failures and the bar across the steps of a concurrent group
 
@@ -435,7 +498,7 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
         with ThreadPoolExecutor(max_workers=workers) as pool:
             list(pool.map(lambda step: attempt(step, max(1, cores // workers)), group))
     bar.close()
-    metrics = _collect_metrics(out, state, quick, steps)
+    metrics = {"experiment": experiment, **_collect_metrics(out, state, quick, steps)}
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "REPORT.md", render_report(metrics))
     print(f"wrote {out / 'metrics.json'} and {out / 'REPORT.md'}")
@@ -484,6 +547,7 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "bench_sparse": read_json(out / "bench_sparse.json", default=None),
         "bench_sis_step": read_json(out / "bench_sis_step.json", default=None),
         "trainings": _training_seconds(out / "models"),
+        "chunk_coverage": read_json(out / "chunk_coverage.json", default=None),
     }
 
 
@@ -537,7 +601,8 @@ def render_report(metrics: dict) -> str:
     """``REPORT.md`` text from the metrics dict written by :func:`reproduce`."""
     env = metrics["environment"]
     lines = [
-        "# priors3d: reproduced results",
+        "# priors3d: reproduced results"
+        + ("" if metrics.get("experiment", "main") == "main" else f", experiment `{metrics['experiment']}`"),
         "",
         f"Mode: **{metrics['mode']}**. Machine: {env['platform']}, {env['cpu_count']} CPU cores, "
         f"Python {env['python']}, torch {env['torch']} ({env['torch_threads']} threads, {env['device']}).",
@@ -614,6 +679,17 @@ def render_report(metrics: dict) -> str:
         if timing:
             lines += ["Forward pass on whole test scans (all frames), mean seconds per scan: "
                       + ", ".join(f"{v} {t:.2f} s" for v, t in timing) + "."]
+    coverage = metrics.get("chunk_coverage")
+    if coverage:
+        views = list(coverage["all"])
+        lines += ["", "## What a training chunk's frames see (`priors3d.data.prepare.chunk_view_coverage`)", "",
+                  "Per object of a random training chunk, the share of its surface voxels seen by the chunk's "
+                  "first k frames (mean), and the share of objects no frame sees:", "",
+                  "| class | objects | " + " | ".join(f"seen, {k} | none, {k}" for k in views) + " |",
+                  "| --- | ---: | " + " | ".join("---: | ---:" for _ in views) + " |"]
+        lines += [f"| {name} | {by_k[views[0]]['objects']} | "
+                  + " | ".join(f"{100 * by_k[k]['mean']:.0f} % | {100 * by_k[k]['none']:.0f} %" for k in views) + " |"
+                  for name, by_k in sorted(coverage.items(), key=lambda item: item[0] == "all")]
     if metrics.get("revealnet_tables"):
         lines += ["", "## RevealNet on the test scans (`python -m priors3d train revealnet`, "
                       "`python -m priors3d eval revealnet`)", "", metrics["revealnet_tables"]]

@@ -6,9 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from priors3d.classes import class_by_name
+from priors3d.classes import THING_NAMES, class_by_name, thing_index
 from priors3d.data.prepare import (
     FramePair,
+    chunk_view_coverage,
     chunk_window,
     correspondences,
     coverage_matrix,
@@ -22,6 +23,7 @@ from priors3d.data.prepare import (
     scan_frame_pairs,
     select_frames,
 )
+from priors3d.data.datasets import load_split
 from priors3d.data.scan import Scan
 from priors3d.geometry.camera import intrinsics, look_at
 from priors3d.geometry.grid import VoxelGrid
@@ -367,3 +369,40 @@ def test_bad_sizes_raise(size):
 def test_random_chunk_validation_names_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=name):
         random_chunk(chunk_scan(), (2.5, 2.0, None), **kwargs)
+
+
+SAMPLE = Path(__file__).resolve().parents[2] / "data_small" / "scans"
+
+
+def test_chunk_view_coverage_counts_what_the_first_frames_see():
+    scans = load_split(SAMPLE, "train")
+    result = chunk_view_coverage(scans, views=(1, 5), chunks=4, seed=3)
+    # by hand: the same chunks, each object's surface voxels seen by the first k of its frames
+    rng, shares = np.random.default_rng(3), {1: {}, 5: {}}
+    for c in range(4):
+        chunk = random_chunk(scans[c % len(scans)], rng=rng)
+        for i in range(chunk.num_instances):
+            voxels = chunk.instance == i + 1
+            if voxels.any():
+                name = THING_NAMES[thing_index(int(chunk.instance_classes[i]))]
+                for k in (1, 5):
+                    seen = coverage_matrix(chunk, voxels)[:k].any(0)
+                    shares[k].setdefault(name, []).append(seen.mean())
+    assert set(result) == set(shares[1]) | {"all"}
+    for name in shares[1]:
+        for k in (1, 5):
+            entry = result[name][str(k)]
+            assert entry["objects"] == len(shares[k][name])
+            assert entry["mean"] == pytest.approx(np.mean(shares[k][name]))
+            assert entry["none"] == pytest.approx(np.mean(np.asarray(shares[k][name]) == 0))
+        assert result[name]["5"]["mean"] >= result[name]["1"]["mean"]  # more frames never see less
+    assert result["all"]["1"]["objects"] == sum(len(v) for v in shares[1].values())
+    assert 0 < result["all"]["1"]["mean"] < result["all"]["5"]["mean"] <= 1
+
+
+@pytest.mark.parametrize("kwargs, name", [({"views": (0,)}, "views"), ({"views": (6,)}, "views"),
+                                          ({"chunks": 0}, "chunks"), ({"scans": []}, "scans")])
+def test_chunk_view_coverage_validation_names_the_argument(kwargs, name):
+    arguments = {"scans": load_split(SAMPLE, "train", limit=1), **kwargs}
+    with pytest.raises(ValueError, match=name):
+        chunk_view_coverage(**arguments)

@@ -127,7 +127,7 @@ def test_reproduce_skips_finished_steps_and_redoes_changed_ones(tmp_path, monkey
     calls, resumed = [], []
     knob = {"value": 1}
 
-    def fake_steps(out, quick, data_dir=None, seeds=1):
+    def fake_steps(out, quick, data_dir=None, seeds=1, experiment="main"):
         def make(name, value):
             target = out / f"{name}.txt"
 
@@ -169,7 +169,7 @@ def test_reproduce_runs_neighbouring_concurrent_steps_together(tmp_path, monkeyp
     events, threads_given = [], {}
     barrier = threading.Barrier(2, timeout=5)  # broken (the step fails) unless two steps run at once
 
-    def fake_steps(out, quick, data_dir=None, seeds=1):
+    def fake_steps(out, quick, data_dir=None, seeds=1, experiment="main"):
         def make(name, concurrent, meet=False, fail=False):
             def run(resume, threads=None):
                 threads_given[name] = threads
@@ -285,6 +285,35 @@ def test_lesson_data_dir_falls_back_to_the_sample_with_a_note(tmp_path, monkeypa
     (tmp_path / "missing" / datasets_mod.DATASET_FILE).write_text("{}")
     assert datasets_mod.lesson_data_dir(sample_dir=sample) == tmp_path / "missing"
     assert datasets_mod.lesson_data_dir("~/elsewhere", quick=True).name == "elsewhere"
+
+
+def test_the_lookalike_experiment_trains_geo_and_five_views_on_its_own_dataset(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "main-data"))  # the main job's dataset, not this one
+    steps = rep._steps(tmp_path, False, seeds=2, experiment="lookalike")
+    assert [s.name for s in steps] == ["make-data lookalike", "train enet", "train models", "train models seed 1",
+                                       "eval sis", "chunk coverage"]
+    data = steps[0]
+    assert data.outputs == [datasets_mod.cache_data_dir("lookalike") / "dataset.json"]
+    assert data.outputs[0].parts[-2] == "lookalike-seed0" and data.inputs[0]["config"]["lookalike"] is True
+    assert data.inputs[0]["counts"] == datasets_mod.DATA_SETTINGS["full"][1]
+    assert steps[3].inputs[0]["jobs"] == [["sis", "geo+5views", 1], ["sis", "geo", 1]]
+    assert {p.name for p in steps[3].outputs} == {"sis_geo+5views_seed1.pt", "sis_geo_seed1.pt"}
+    assert steps[4].inputs[0]["variants"] == ["geo", "geo+5views"] and steps[4].inputs[0]["seeds"] == 2
+    assert rep._steps(tmp_path, False, tmp_path / "look", experiment="lookalike")[0].outputs == [
+        tmp_path / "look" / "dataset.json"]
+    with pytest.raises(ValueError, match="experiment='lookalikes'"):
+        rep.reproduce(tmp_path / "out", experiment="lookalikes")
+    assert not (tmp_path / "out").exists()
+    coverage = {"all": {"1": {"mean": 0.17, "none": 0.66, "objects": 50}, "5": {"mean": 0.65, "none": 0.06, "objects": 50}},
+                "chair": {"1": {"mean": 0.1, "none": 0.7, "objects": 20}, "5": {"mean": 0.53, "none": 0.06, "objects": 20}}}
+    # (sorted keys, as read back from JSON: the report puts the total last)
+    report = rep.render_report({"experiment": "lookalike", "mode": "full", "steps": {}, "notebooks": {},
+                                "chunk_coverage": coverage, "environment": {
+                                    "platform": "p", "cpu_count": 2, "python": "3", "torch": "x",
+                                    "torch_threads": 2, "device": "cpu"}})
+    assert report.startswith("# priors3d: reproduced results, experiment `lookalike`")
+    assert "| chair | 20 | 10 % | 70 % | 53 % | 6 % |\n| all | 50 | 17 % | 66 % | 65 % | 6 % |" in report
 
 
 def test_the_main_job_trains_every_model_of_a_seed_in_one_pool_longest_first(tmp_path, monkeypatch):

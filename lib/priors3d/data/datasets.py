@@ -48,6 +48,7 @@ __all__ = [
     "DATA_SETTINGS",
     "scan_name",
     "default_data_dir",
+    "cache_data_dir",
     "lesson_data_dir",
     "GEOMETRY_CHANNELS",
     "DetectionSample",
@@ -93,8 +94,12 @@ def default_data_dir(quick: bool = False) -> Path:
     env = os.environ.get("PRIORS3D_DATA_DIR")
     if env:
         return Path(env).expanduser()
-    preset = DATA_SETTINGS["quick" if quick else "full"][0]
-    return Path.home() / ".cache" / "priors3d" / "datasets" / f"{preset}-seed{DATA_SEED}"
+    return cache_data_dir(DATA_SETTINGS["quick" if quick else "full"][0])
+
+
+def cache_data_dir(preset: str, seed: int = DATA_SEED) -> Path:
+    """``~/.cache/priors3d/datasets/<preset>-seed<seed>``: where a dataset of that preset and seed is kept."""
+    return Path.home() / ".cache" / "priors3d" / "datasets" / f"{preset}-seed{seed}"
 
 
 def lesson_data_dir(data_dir=None, quick: bool = False, sample_dir="../data_small/scans") -> Path:

@@ -39,6 +39,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from ..classes import THING_NAMES, thing_index
 from ..geometry.camera import unproject_depth
 from ..geometry.grid import VoxelGrid
 from ..geometry.projection import check_depth_tolerance, voxel_pixels
@@ -64,6 +65,7 @@ __all__ = [
     "make_chunk",
     "chunk_window",
     "random_chunk",
+    "chunk_view_coverage",
     "LABEL_FILL_VOXELS",
     "frame_semantic_labels",
 ]
@@ -508,6 +510,48 @@ def random_chunk(scan: Scan, size_m=CHUNK_SIZE_M, *, rng, min_fraction: float = 
     meta = copy.deepcopy(chunk.meta)
     meta["chunk"]["size_m"] = [None if s is None else float(s) for s in size_m]
     return dataclasses.replace(chunk, meta=meta)
+
+
+def chunk_view_coverage(scans: Sequence[Scan], views=(1, 3, 5), chunks: int = 120, seed: int = 0) -> dict:
+    """How much of its objects a training chunk's best k frames see: the colour the k-view variants train with.
+
+    Draws ``chunks`` chunks with :func:`random_chunk` (the scans in turn, one generator seeded ``seed``; its
+    frames in pick order, so the first k are the chunk of a k-view variant) and, for each kept object with an
+    observed surface, the share of its labelled surface voxels that at least one of the first k frames sees
+    (:func:`coverage_matrix`'s rule, the back-projection's). At test time a whole scan is seen by all its
+    frames, so this is what separates training from testing for the colour variants.
+
+    Args:
+        scans: the :class:`Scan` s to cut (e.g. the train split); views: frame counts k, each 1..5;
+        chunks: positive int; seed: the chunks' generator seed.
+    Returns:
+        {class name or "all": {str(k): {"mean": mean share seen, "none": share of objects no frame sees,
+        "objects": count}}}, the classes in thing order, those with no object left out.
+    """
+    scans = list(scans)
+    if not scans or not all(isinstance(s, Scan) for s in scans):
+        raise ValueError(f"scans must be a non-empty sequence of Scan, got {type(scans).__name__} of {len(scans)}")
+    views = [check_int("views", k, 1) for k in views]
+    if not views or max(views) > MAX_CHUNK_FRAMES:
+        raise ValueError(f"views={views} must be frame counts between 1 and {MAX_CHUNK_FRAMES}")
+    chunks = check_int("chunks", chunks, 1)
+    rng = np.random.default_rng(seed)
+    seen = {name: {k: [] for k in views} for name in (*THING_NAMES, "all")}
+    for c in range(chunks):
+        chunk = random_chunk(scans[c % len(scans)], rng=rng, max_frames=max(views))
+        for i in range(chunk.num_instances):
+            voxels = chunk.instance == i + 1
+            if not voxels.any():
+                continue
+            by_frame = coverage_matrix(chunk, voxels)  # (frames, voxels of the object)
+            name = THING_NAMES[thing_index(int(chunk.instance_classes[i]))]
+            for k in views:
+                share = float(by_frame[:k].any(0).mean()) if len(by_frame) else 0.0
+                seen[name][k].append(share)
+                seen["all"][k].append(share)
+    return {name: {str(k): {"mean": float(np.mean(v)), "none": float(np.mean(np.asarray(v) == 0.0)),
+                            "objects": len(v)} for k, v in by_k.items()}
+            for name, by_k in seen.items() if by_k[views[0]]}
 
 
 # --- 2D labels for the frames (Section 3.5.1) ----------------------------------------------------------
