@@ -149,3 +149,26 @@ def test_readouts_score_every_row_and_write_tables(tmp_path):
     assert read_json(tmp_path / "out" / "csc_metrics.json").keys() == results.keys()
     tables = (tmp_path / "out" / "csc_tables.md").read_text()
     assert "| random init | 2 |" in tables and "| pointcontrast seed 0 |" in tables
+
+
+def test_readout_tables_lay_out_fig_5_3_by_variant_and_matches():
+    from priors3d.train.csc import readout_tables
+
+    def row(method, variant, n, miou, within):
+        return {"method": method, "variant": variant, "num_matches": n,
+                "retrieval": {"top1": 0.0, "within_voxel": within}, "probe": {"miou": miou, "accuracy": 0.5}}
+
+    results = {"random init seed 0": {"method": "random init", "retrieval": {"top1": 0.0, "within_voxel": 0.01},
+                                      "probe": {"miou": 0.09, "accuracy": 0.3}},
+               "csc n=256 seed 0": row("csc n=256", "csc", 256, 0.18, 0.02),
+               "csc n=256 seed 1": row("csc n=256", "csc", 256, 0.20, 0.03),
+               "csc n=1024 seed 0": row("csc n=1024", "csc", 1024, 0.21, 0.04),
+               "pointcontrast n=256 seed 0": row("pointcontrast n=256", "pointcontrast", 256, 0.17, 0.05)}
+    tables = readout_tables(results, "val")
+    probe = tables.split("### probe mIoU by matches")[1].split("###")[0]
+    assert "| variant | N = 256 | N = 1024 |" in probe
+    assert "| csc | 19.0 (spread 2.0) | 21.0 |" in probe and "| pointcontrast | 17.0 | - |" in probe
+    assert "| csc | 2.5 (spread 1.0) | 4.0 |" in tables.split("### retrieval within 1 voxel by matches")[1]
+    # one matches count: no grid
+    single = {k: v for k, v in results.items() if "1024" not in k}
+    assert "by matches per scene" not in readout_tables(single, "val")

@@ -227,8 +227,9 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     other values add " n=<N>" / " t=<T>" to the row and its method). Retrieval on ``retrieval_pairs`` frame pairs of ``split`` (overlap at least
     ``min_overlap``); the probe
     trained on ``probe_frames`` frames of each of the first ``probe_scans`` train scans and scored on as many
-    frames of every ``split`` scan. Writes ``<out_dir>/csc_metrics.json`` (per row) and ``csc_tables.md``
-    (per row and the mean and spread of each method over its seeds); returns the per-row dict. ``device``:
+    frames of every ``split`` scan. A pre-trained row also records its ``variant`` (with " t=<T>") and
+    ``num_matches``. Writes ``<out_dir>/csc_metrics.json`` (per row) and ``csc_tables.md``
+    (:func:`readout_tables`); returns the per-row dict. ``device``:
     where the networks embed the views (the probe and the scores run on the CPU).
     """
     for variant in variants:  # before minutes of loading
@@ -240,20 +241,23 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     pair_data = retrieval_views(held_out, retrieval_pairs, voxel_size, min_overlap=min_overlap)
     train_views = probe_views(train_scans, probe_frames, voxel_size, seed=1)
     test_views = probe_views(held_out, probe_frames, voxel_size, seed=2)
-    rows = [(f"random init seed {k}", "random init", lambda k=k: new_model("csc", voxel_size, k, device=device))
+    rows = [(f"random init seed {k}", "random init", lambda k=k: new_model("csc", voxel_size, k, device=device), {})
             for k in random_seeds]
     for variant in variants:
         for n in num_matches:
             for t in temperatures:
                 method = variant + ("" if n is None else f" n={n}") + ("" if t is None else f" t={t:g}")
+                setting = {"variant": variant + ("" if t is None else f" t={t:g}"),
+                           "num_matches": CSCConfig.num_matches if n is None else int(n)}
                 for k in seeds:
                     path = checkpoint_path(models_dir, variant, k, n, t)
                     if path.exists():
-                        rows.append((f"{method} seed {k}", method, lambda p=path: load_csc(p, device)))
+                        rows.append((f"{method} seed {k}", method, lambda p=path: load_csc(p, device), setting))
     results = {}
-    for name, method, make in tqdm(rows, desc="read-outs", disable=not progress):
+    for name, method, make, setting in tqdm(rows, desc="read-outs", disable=not progress):
         embed = batch_statistics_embedding(make().backbone)
-        results[name] = {"method": method, "retrieval": correspondence_retrieval(embed, pair_data),
+        results[name] = {"method": method, **setting,
+                         "retrieval": correspondence_retrieval(embed, pair_data),
                          "probe": _probe(embed, train_views, test_views, seed=0)}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "csc_metrics.json", results)
@@ -266,8 +270,28 @@ def _summary(values: list[float]) -> str:
     return f"{mean:.1f}" if len(values) == 1 else f"{mean:.1f} (spread {100 * (max(values) - min(values)):.1f})"
 
 
+def _matches_grids(results: dict) -> list[str]:
+    """Fig. 5.3's layout: variant x matches per scene, probe mIoU and retrieval within one voxel, mean (spread)
+    over seeds; [] unless the pre-trained rows span two or more ``num_matches``."""
+    trained = [r for r in results.values() if "num_matches" in r]
+    counts = sorted({r["num_matches"] for r in trained})
+    if len(counts) < 2:
+        return []
+    lines = []
+    for title, score in (("probe mIoU", lambda r: r["probe"]["miou"]),
+                         ("retrieval within 1 voxel", lambda r: r["retrieval"]["within_voxel"])):
+        lines += ["", f"### {title} by matches per scene (mean over seeds, spread: max - min)\n",
+                  "| variant | " + " | ".join(f"N = {n}" for n in counts) + " |", "|---|" + "---:|" * len(counts)]
+        for variant in dict.fromkeys(r["variant"] for r in trained):
+            cells = [[score(r) for r in trained if r["variant"] == variant and r["num_matches"] == n] for n in counts]
+            lines.append(f"| {variant} | " + " | ".join(_summary(c) if c else "-" for c in cells) + " |")
+    return lines
+
+
 def readout_tables(results: dict, split: str) -> str:
-    """Markdown: every row's retrieval and probe, then each method's mean and spread (max - min) over seeds."""
+    """Markdown: every row's retrieval and probe, then each method's mean and spread (max - min) over seeds,
+    and with rows of several ``num_matches`` the variant x matches grids of Fig. 5.3. ``results``: the dict
+    :func:`evaluate_pretraining` returns (or several of its ``csc_metrics.json`` merged, e.g. one per seed)."""
     lines = [f"### Frozen features on {split} scans: correspondence retrieval and linear probe (%)\n",
              "| row | retrieval top-1 | retrieval within 1 voxel | probe mIoU | probe accuracy |", "|---|---:|---:|---:|---:|"]
     for name, r in results.items():
@@ -281,4 +305,4 @@ def readout_tables(results: dict, split: str) -> str:
         lines.append(f"| {method} | {len(rs)} | {_summary([r['retrieval']['top1'] for r in rs])} | "
                      f"{_summary([r['retrieval']['within_voxel'] for r in rs])} | "
                      f"{_summary([r['probe']['miou'] for r in rs])} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _matches_grids(results)) + "\n"
