@@ -9,8 +9,9 @@ STAMP := $(VENV)/.priors3d-installed
 RESULTS ?= results
 SEEDS ?= 1
 LOOKALIKE_SEEDS ?= 2
+PARTITION_SEEDS ?= 2
 
-.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike lab student bench bench-deps clean-results system-libs kernel
+.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike reproduce-partitions lab student bench bench-deps clean-results system-libs kernel
 
 setup: system-libs $(STAMP) kernel
 
@@ -69,6 +70,10 @@ reproduce: setup bench-deps
 # Colour against geometry where geometry cannot name the class (docs/3d-sis.md §7), outside the main job.
 reproduce-lookalike: setup
 	$(PY) -m priors3d reproduce --experiment lookalike --out $(RESULTS)/lookalike --seeds $(LOOKALIKE_SEEDS)
+
+# Fig. 5.3 in miniature (docs/csc.md §9): 1, 2, 4 and 8 partitions x 256, 1024 and 2048 matches per scene.
+reproduce-partitions: setup
+	$(PY) -m priors3d reproduce --experiment partitions --out $(RESULTS)/partitions --seeds $(PARTITION_SEEDS)
 
 # spconv, for the sparse-convolution benchmark only (pyproject's "bench" extra); without it the benchmark
 # times priors3d alone.

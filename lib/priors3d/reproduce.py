@@ -389,14 +389,73 @@ def _lookalike_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds
     return steps
 
 
+#: ``reproduce --experiment partitions`` (Fig. 5.3 in miniature, docs/csc.md §9): the pre-training variants
+#: (P = 8, 4, 2 and 1 partitions) crossed with the matches sampled per scene, each run half the main recipe's
+#: steps.
+PARTITION_VARIANTS = ("csc", "csc-p4", "csc-p2", "pointcontrast")
+PARTITION_MATCHES = (2048, 1024, 256)
+PARTITION_STEPS = 250
+
+
+def _partition_jobs() -> list[tuple[str, int]]:
+    """The (variant, matches) runs of one seed, longest first: the partitioned losses' time grows with the
+    matches (their N x N relative positions; P = 8 at N = 2048 took 424 s against 251 s at 256, one thread),
+    PointContrast's does not (236-244 s at every N), so the two workers end together."""
+    partitioned = [(v, n) for n in PARTITION_MATCHES for v in PARTITION_VARIANTS if v != "pointcontrast"]
+    return partitioned + [("pointcontrast", n) for n in PARTITION_MATCHES]
+
+
+def _partition_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+    """``reproduce --experiment partitions`` (docs/csc.md §9): the main job's dataset, then for each seed
+    0 .. ``seeds`` - 1 the 12 pre-trainings of :data:`PARTITION_VARIANTS` x :data:`PARTITION_MATCHES`
+    (:data:`PARTITION_STEPS` steps each; QUICK: the quick recipe), two at a time with one thread, and their
+    read-outs on the val scans with the grids of Fig. 5.3 (:func:`~priors3d.train.csc.readout_tables`)."""
+    from .train.csc import RECIPES as CSC_RECIPES
+    from .train.csc import checkpoint_path
+
+    check_int("seeds", seeds, 1)
+    data = _data_step(out, quick, data_dir)
+    data_dir = data.outputs[0].parent
+    models, csc_out, recipe = out / "models", out / "csc", "quick" if quick else "compact"
+    steps_argument = [] if quick else ["--steps", str(PARTITION_STEPS)]
+    seed_list = list(range(seeds))
+
+    def training_step(seed: int) -> Step:
+        jobs = _partition_jobs()
+        outputs = [checkpoint_path(models, v, seed, n) for v, n in jobs]
+
+        def run(resume: bool):
+            common = _train_arguments(data_dir, models, recipe, resume)
+            _train_in_parallel([(f"csc {v} n={n}{_seed_label(seed)}",
+                                 ["csc", "--variant", v, "--num-matches", str(n), "--seed", str(seed),
+                                  *steps_argument, *common], path.with_name(f"{path.stem}_train.log"))
+                                for (v, n), path in zip(jobs, outputs)], models, f"pre-training{_seed_label(seed)}")
+
+        return Step(f"train csc{_seed_label(seed)}", [{"recipe": recipe, "steps": steps_argument,
+                                                       "jobs": [list(j) for j in jobs]}], outputs, run)
+
+    def eval_step(resume: bool):
+        from .train.csc import evaluate_pretraining
+
+        evaluate_pretraining(data_dir, models, csc_out, variants=tuple(reversed(PARTITION_VARIANTS)),
+                             seeds=tuple(seed_list), random_seeds=(0,), num_matches=tuple(sorted(PARTITION_MATCHES)),
+                             min_overlap=CSC_RECIPES[recipe].min_overlap, progress=False)
+
+    return ([data] + [training_step(k) for k in seed_list]
+            + [Step("eval csc", [{"recipe": recipe, "seeds": seeds}],
+                    [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_step)])
+
+
 #: What ``reproduce --experiment NAME`` runs: the main job, or an experiment outside it.
-EXPERIMENTS = ("main", "lookalike")
+EXPERIMENTS = ("main", "lookalike", "partitions")
 
 
 def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1, experiment: str = "main"
            ) -> list[Step]:
     if experiment == "lookalike":
         return _lookalike_steps(out, quick, data_dir, seeds)
+    if experiment == "partitions":
+        return _partition_steps(out, quick, data_dir, seeds)
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir, seeds)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
@@ -438,7 +497,8 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
     every model with seeds 0 .. seeds - 1 (the tables then give each row's mean and spread). ``jobs``: how many
     concurrent steps (the notebooks) run at once, each with ``cores // jobs`` torch threads (None: the
     machine's cores, at most :data:`PARALLEL_TRAININGS`; 1 runs every step after the other). ``experiment``:
-    one of :data:`EXPERIMENTS`, "main" (the main job) or "lookalike" (:func:`_lookalike_steps`)."""
+    one of :data:`EXPERIMENTS`, "main" (the main job), "lookalike" (:func:`_lookalike_steps`) or
+    "partitions" (:func:`_partition_steps`)."""
     from concurrent.futures import ThreadPoolExecutor
     from threading import Lock
 

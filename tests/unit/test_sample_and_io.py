@@ -380,3 +380,27 @@ def test_the_main_job_pre_trains_through_the_command_line_and_scores_the_feature
     score.run(False)
     metrics = read_json(tmp_path / "csc" / "csc_metrics.json")
     assert set(metrics) == {"random init seed 0", "random init seed 1", "csc seed 0", "pointcontrast seed 0"}
+
+
+def test_the_partitions_experiment_crosses_four_variants_with_three_match_counts(tmp_path, monkeypatch):
+    monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "main-data"))  # the main job's dataset
+    steps = rep._steps(tmp_path, False, seeds=2, experiment="partitions")
+    assert [s.name for s in steps] == ["make-data compact", "train csc", "train csc seed 1", "eval csc"]
+    assert steps[0].outputs == [tmp_path / "main-data" / "dataset.json"]
+    jobs = steps[2].inputs[0]["jobs"]
+    assert len(jobs) == 12 and {tuple(j) for j in jobs} == {(v, n) for v in rep.PARTITION_VARIANTS
+                                                              for n in rep.PARTITION_MATCHES}
+    assert jobs[0] == ["csc", 2048] and jobs[-3:] == [["pointcontrast", n] for n in rep.PARTITION_MATCHES]
+    assert steps[2].inputs[0]["steps"] == ["--steps", str(rep.PARTITION_STEPS)]
+    names = {p.name for p in steps[2].outputs}
+    assert "csc_csc_n2048_seed1.pt" in names and "csc_pointcontrast_seed1.pt" in names  # 1024 is the default
+    assert {p.name for p in steps[1].outputs} == {n.replace("_seed1", "") for n in names}
+    assert rep._steps(tmp_path, True, tmp_path / "d", experiment="partitions")[1].inputs[0]["steps"] == []
+
+    started = []
+    monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what: started.extend(jobs))
+    steps[2].run(resume=False)
+    name, arguments, log = started[0]
+    assert name == "csc csc n=2048 seed 1" and log.name == "csc_csc_n2048_seed1_train.log"
+    assert arguments[:9] == ["csc", "--variant", "csc", "--num-matches", "2048", "--seed", "1", "--steps", "250"]
+    assert "--force" in arguments and str(tmp_path / "main-data") in arguments
