@@ -399,8 +399,9 @@ PARTITION_STEPS = 250
 
 def _partition_jobs() -> list[tuple[str, int]]:
     """The (variant, matches) runs of one seed, longest first: the partitioned losses' time grows with the
-    matches (their N x N relative positions; P = 8 at N = 2048 took 424 s against 251 s at 256, one thread),
-    PointContrast's does not (236-244 s at every N), so the two workers end together."""
+    matches (their N x N relative positions: 279-299 s at N = 2048 against 178-224 s at 256, one thread, in
+    the three-seed run of docs/csc.md §9), PointContrast's hardly (188-243 s at every N), so the two workers
+    end together."""
     partitioned = [(v, n) for n in PARTITION_MATCHES for v in PARTITION_VARIANTS if v != "pointcontrast"]
     return partitioned + [("pointcontrast", n) for n in PARTITION_MATCHES]
 

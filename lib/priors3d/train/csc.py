@@ -246,9 +246,9 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     for variant in variants:
         for n in num_matches:
             for t in temperatures:
-                method = variant + ("" if n is None else f" n={n}") + ("" if t is None else f" t={t:g}")
-                setting = {"variant": variant + ("" if t is None else f" t={t:g}"),
-                           "num_matches": CSCConfig.num_matches if n is None else int(n)}
+                t_label = "" if t is None else f" t={t:g}"
+                method = variant + ("" if n is None else f" n={n}") + t_label
+                setting = {"variant": variant + t_label, "num_matches": CSCConfig.num_matches if n is None else int(n)}
                 for k in seeds:
                     path = checkpoint_path(models_dir, variant, k, n, t)
                     if path.exists():
