@@ -77,12 +77,13 @@ from .build import PRESETS
 __all__ = ["DEFAULT_COUNTS", "scan_seeds", "parse_counts", "generate_dataset", "format_summary",
            "DatasetMismatchError", "ForeignFolderError", "GenerationInterrupted"]
 
-#: Scans per split for each preset. Compact and lookalike: the main job's
+#: Scans per split for each preset. Compact, lookalike and dense-clouds: the main job's
 #: (:data:`~priors3d.data.datasets.DATA_SETTINGS`), about 1.1-1.5 s per scan and core, so its 240 scans take
 #: roughly 3 minutes on two cores. Tiny: a few seconds, for tests and quick runs.
 DEFAULT_COUNTS = {
     "compact": dict(DATA_SETTINGS["full"][1]),
     "lookalike": dict(DATA_SETTINGS["full"][1]),
+    "dense-clouds": dict(DATA_SETTINGS["full"][1]),
     "tiny": {"train": 6, "val": 2, "test": 2},
 }
 THING_NAMES = [c.name for c in CLASSES if c.is_thing]
