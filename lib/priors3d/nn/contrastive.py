@@ -68,25 +68,39 @@ def scene_context_partitions(xyz: torch.Tensor, scheme: str = "angular", partiti
     if xyz.ndim != 2 or xyz.shape[1] != 3 or not xyz.is_floating_point():
         raise ValueError(f"xyz must be an (N, 3) float tensor, got {tuple(xyz.shape)} {xyz.dtype}")
     p = num_partitions(scheme, partitions)
+    # N x N work in int8 where it can be (ids are at most 8): the float -> int8 cast truncates as .long()
+    # would, so the result is the same bit for bit, in about half the time of an int64 pass.
     dx, dy, dz = (xyz[None, :, a] - xyz[:, None, a] for a in range(3))  # (N, N) each: x_k - x_i
-    distance = torch.sqrt(dx * dx + dy * dy + dz * dz)  # Eq. 5.1
     if scheme == "angular":
         check_positive("radius", radius)
         bins = 4 if p == 8 else p
-        azimuth = torch.remainder(torch.atan2(dy, dx), 2 * math.pi)  # Eq. 5.2, in [0, 2 pi)
-        part = torch.clamp((azimuth * (bins / (2 * math.pi))).long(), max=bins - 1)
+        if bins == 1:
+            part = torch.zeros(dx.shape, dtype=torch.int8, device=xyz.device)
+        else:
+            azimuth = torch.remainder(torch.atan2(dy, dx), 2 * math.pi)  # Eq. 5.2, in [0, 2 pi)
+            part = (azimuth * (bins / (2 * math.pi))).to(torch.int8).clamp_(max=bins - 1)
         if p == 8:
-            part = part + bins * (distance >= radius).long()
-        excluded = torch.zeros_like(part, dtype=torch.bool)
+            part += (_distance(dx, dy, dz) >= radius).to(torch.int8) * bins
+        excluded = None
     else:
         check_positive("inner", inner)
         check_positive("outer", outer)
         if not inner < outer:
             raise ValueError(f"inner={inner} must be below outer={outer}")
-        part = 2 * (distance > outer).long() + (dz < 0).long()
+        distance = _distance(dx, dy, dz)
+        part = (distance > outer).to(torch.int8) * 2 + (dz < 0).to(torch.int8)
         excluded = (distance <= inner) | (dz == 0)
-    excluded |= torch.eye(len(xyz), dtype=torch.bool, device=xyz.device)
-    return torch.where(excluded, torch.full_like(part, -1), part)
+    if excluded is not None:
+        part.masked_fill_(excluded, -1)
+    return part.long().fill_diagonal_(-1)
+
+
+def _distance(dx: torch.Tensor, dy: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
+    """Eq. 5.1, sqrt(dx^2 + dy^2 + dz^2), summed in that order with one scratch tensor (no fused
+    multiply-add, so it equals the plain expression bit for bit); overwrites ``dx``."""
+    scratch = torch.mul(dy, dy)
+    dx.mul_(dx).add_(scratch)
+    return dx.add_(torch.mul(dz, dz, out=scratch)).sqrt_()
 
 
 def point_info_nce(query: torch.Tensor, key: torch.Tensor, temperature: float = 0.4,
