@@ -10,8 +10,9 @@ RESULTS ?= results
 SEEDS ?= 1
 LOOKALIKE_SEEDS ?= 2
 PARTITION_SEEDS ?= 2
+DENSE_SEEDS ?= 3
 
-.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike reproduce-partitions lab student bench bench-deps clean-results system-libs kernel
+.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike reproduce-partitions reproduce-dense lab student bench bench-deps clean-results system-libs kernel
 
 setup: system-libs $(STAMP) kernel
 
@@ -74,6 +75,10 @@ reproduce-lookalike: setup
 # Fig. 5.3 in miniature (docs/csc.md §9): 1, 2, 4 and 8 partitions x 256, 1024 and 2048 matches per scene.
 reproduce-partitions: setup
 	$(PY) -m priors3d reproduce --experiment partitions --out $(RESULTS)/partitions --seeds $(PARTITION_SEEDS)
+
+# CSC against PointContrast on frame clouds at 2 cm (docs/csc.md §11): about four times the matches per pair.
+reproduce-dense: setup
+	$(PY) -m priors3d reproduce --experiment dense-clouds --out $(RESULTS)/dense-clouds --seeds $(DENSE_SEEDS)
 
 # spconv, for the sparse-convolution benchmark only (pyproject's "bench" extra); without it the benchmark
 # times priors3d alone.

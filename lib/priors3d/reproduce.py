@@ -406,23 +406,26 @@ def _partition_jobs() -> list[tuple[str, int]]:
     return partitioned + [("pointcontrast", n) for n in PARTITION_MATCHES]
 
 
-def _partition_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
-    """``reproduce --experiment partitions`` (docs/csc.md §9): the main job's dataset, then for each seed
-    0 .. ``seeds`` - 1 the 12 pre-trainings of :data:`PARTITION_VARIANTS` x :data:`PARTITION_MATCHES`
-    (:data:`PARTITION_STEPS` steps each; QUICK: the quick recipe), two at a time with one thread, and their
-    read-outs on the val scans with the grids of Fig. 5.3 (:func:`~priors3d.train.csc.readout_tables`)."""
+def _pretraining_steps(out: Path, quick: bool, data_dir: Path | None, seeds: int, preset: str | None,
+                       jobs: list[tuple[str, int]], steps: int | None) -> list[Step]:
+    """An experiment of pre-trainings alone: ``preset``'s dataset (None: the main job's), for each seed
+    0 .. ``seeds`` - 1 the (variant, matches) runs of ``jobs`` (``steps`` each, None: the recipe's; QUICK: the
+    quick recipe), two at a time with one thread, and their read-outs on the val scans
+    (:func:`~priors3d.train.csc.evaluate_pretraining`, with Fig. 5.3's grids where the runs span two or more
+    match counts), random init scored with seed 0."""
     from .train.csc import RECIPES as CSC_RECIPES
     from .train.csc import checkpoint_path
 
     check_int("seeds", seeds, 1)
-    data = _data_step(out, quick, data_dir)
+    data = _data_step(out, quick, data_dir, preset=preset)
     data_dir = data.outputs[0].parent
     models, csc_out, recipe = out / "models", out / "csc", "quick" if quick else "compact"
-    steps_argument = [] if quick else ["--steps", str(PARTITION_STEPS)]
+    steps_argument = [] if quick or steps is None else ["--steps", str(steps)]
     seed_list = list(range(seeds))
+    variants = tuple(dict.fromkeys(v for v, _ in reversed(jobs)))
+    matches = tuple(sorted({n for _, n in jobs}))
 
     def training_step(seed: int) -> Step:
-        jobs = _partition_jobs()
         outputs = [checkpoint_path(models, v, seed, n) for v, n in jobs]
 
         def run(resume: bool):
@@ -438,17 +441,35 @@ def _partition_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds
     def eval_step(resume: bool):
         from .train.csc import evaluate_pretraining
 
-        evaluate_pretraining(data_dir, models, csc_out, variants=tuple(reversed(PARTITION_VARIANTS)),
-                             seeds=tuple(seed_list), random_seeds=(0,), num_matches=tuple(sorted(PARTITION_MATCHES)),
-                             min_overlap=CSC_RECIPES[recipe].min_overlap, progress=False)
+        evaluate_pretraining(data_dir, models, csc_out, variants=variants, seeds=tuple(seed_list), random_seeds=(0,),
+                             num_matches=matches, min_overlap=CSC_RECIPES[recipe].min_overlap, progress=False)
 
     return ([data] + [training_step(k) for k in seed_list]
             + [Step("eval csc", [{"recipe": recipe, "seeds": seeds}],
                     [csc_out / "csc_metrics.json", csc_out / "csc_tables.md"], eval_step)])
 
 
+def _partition_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+    """``reproduce --experiment partitions`` (docs/csc.md §9): the main job's dataset, then for each seed the
+    12 pre-trainings of :data:`PARTITION_VARIANTS` x :data:`PARTITION_MATCHES` (:data:`PARTITION_STEPS` steps
+    each) and their read-outs with the grids of Fig. 5.3 (:func:`_pretraining_steps`)."""
+    return _pretraining_steps(out, quick, data_dir, seeds, None, _partition_jobs(), PARTITION_STEPS)
+
+
+#: ``reproduce --experiment dense-clouds`` (docs/csc.md §11): CSC and PointContrast on the ``dense-clouds``
+#: scans (frame clouds at 2 cm, about 4,600 voxel matches per pair), 2,048 matches per scene, the main recipe's
+#: 500 steps. CSC first: its N x N partitions make it the longer run.
+DENSE_CLOUD_JOBS = [("csc", 2048), ("pointcontrast", 2048)]
+
+
+def _dense_cloud_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+    """``reproduce --experiment dense-clouds`` (docs/csc.md §11): the ``dense-clouds`` dataset, then for each
+    seed the runs of :data:`DENSE_CLOUD_JOBS` and their read-outs (:func:`_pretraining_steps`)."""
+    return _pretraining_steps(out, quick, data_dir, seeds, "dense-clouds", DENSE_CLOUD_JOBS, None)
+
+
 #: What ``reproduce --experiment NAME`` runs: the main job, or an experiment outside it.
-EXPERIMENTS = ("main", "lookalike", "partitions")
+EXPERIMENTS = ("main", "lookalike", "partitions", "dense-clouds")
 
 
 def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1, experiment: str = "main"
@@ -457,6 +478,8 @@ def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1,
         return _lookalike_steps(out, quick, data_dir, seeds)
     if experiment == "partitions":
         return _partition_steps(out, quick, data_dir, seeds)
+    if experiment == "dense-clouds":
+        return _dense_cloud_steps(out, quick, data_dir, seeds)
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir, seeds)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
