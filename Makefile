@@ -10,7 +10,7 @@ RESULTS ?= results
 SEEDS ?= 1
 LOOKALIKE_SEEDS ?= 2
 PARTITION_SEEDS ?= 2
-DENSE_SEEDS ?= 3
+DENSE_SEEDS ?= 2
 
 .PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike reproduce-partitions reproduce-dense lab student bench bench-deps clean-results system-libs kernel
 
@@ -76,7 +76,7 @@ reproduce-lookalike: setup
 reproduce-partitions: setup
 	$(PY) -m priors3d reproduce --experiment partitions --out $(RESULTS)/partitions --seeds $(PARTITION_SEEDS)
 
-# CSC against PointContrast on frame clouds at 2 cm (docs/csc.md §11): about four times the matches per pair.
+# CSC, the released partitions and PointContrast on frame clouds at 2 cm (docs/csc.md §11): four times the matches.
 reproduce-dense: setup
 	$(PY) -m priors3d reproduce --experiment dense-clouds --out $(RESULTS)/dense-clouds --seeds $(DENSE_SEEDS)
 

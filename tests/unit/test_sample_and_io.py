@@ -413,11 +413,12 @@ def test_the_dense_clouds_experiment_pre_trains_csc_and_pointcontrast_on_its_own
     assert [s.name for s in steps] == ["make-data dense-clouds", "train csc", "train csc seed 1", "eval csc"]
     assert steps[0].outputs == [datasets_mod.cache_data_dir("dense-clouds") / "dataset.json"]
     assert steps[0].inputs[0]["config"]["point_voxel_size"] == 0.02
-    assert steps[2].inputs[0]["jobs"] == [["csc", 2048], ["pointcontrast", 2048]]
+    assert steps[2].inputs[0]["jobs"] == [["csc", 2048], ["csc-released", 2048], ["pointcontrast", 2048]]
     assert steps[2].inputs[0]["steps"] == []  # the main recipe's steps
-    assert {p.name for p in steps[2].outputs} == {"csc_csc_n2048_seed1.pt", "csc_pointcontrast_n2048_seed1.pt"}
+    assert {p.name for p in steps[2].outputs} == {"csc_csc_n2048_seed1.pt", "csc_csc-released_n2048_seed1.pt",
+                                                  "csc_pointcontrast_n2048_seed1.pt"}
     evaluated = {}
     monkeypatch.setattr("priors3d.train.csc.evaluate_pretraining", lambda *a, **k: evaluated.update(k))
     steps[3].run(resume=False)
-    assert evaluated["variants"] == ("pointcontrast", "csc") and evaluated["num_matches"] == (2048,)
+    assert evaluated["variants"] == ("pointcontrast", "csc-released", "csc") and evaluated["num_matches"] == (2048,)
     assert evaluated["seeds"] == (0, 1)
