@@ -76,7 +76,7 @@ reproduce-lookalike: setup
 reproduce-partitions: setup
 	$(PY) -m priors3d reproduce --experiment partitions --out $(RESULTS)/partitions --seeds $(PARTITION_SEEDS)
 
-# CSC, the released partitions and PointContrast on frame clouds at 2 cm (docs/csc.md §11): four times the matches.
+# CSC, the released partitions and PointContrast on frame clouds at 2 cm (docs/csc.md §10): four times the matches.
 reproduce-dense: setup
 	$(PY) -m priors3d reproduce --experiment dense-clouds --out $(RESULTS)/dense-clouds --seeds $(DENSE_SEEDS)
 

@@ -623,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="main (the main job; default), lookalike (bookshelves built as cabinets: geo against "
                           "geo+5views, docs/3d-sis.md §7), partitions (pre-training with 1, 2, 4 and 8 "
                           "partitions x 256, 1024 and 2048 matches, Fig. 5.3, docs/csc.md §9) or dense-clouds "
-                          "(CSC, the released partitions and PointContrast on frame clouds at 2 cm, docs/csc.md §11)")
+                          "(CSC, the released partitions and PointContrast on frame clouds at 2 cm, docs/csc.md §10)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")

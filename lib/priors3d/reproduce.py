@@ -456,7 +456,7 @@ def _partition_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds
     return _pretraining_steps(out, quick, data_dir, seeds, None, _partition_jobs(), PARTITION_STEPS)
 
 
-#: ``reproduce --experiment dense-clouds`` (docs/csc.md §11): CSC, the released scripts' partitions and
+#: ``reproduce --experiment dense-clouds`` (docs/csc.md §10): CSC, the released scripts' partitions and
 #: PointContrast on the ``dense-clouds`` scans (frame clouds at 2 cm, about 4,600 voxel matches per pair), 2,048
 #: matches per scene, the main recipe's 500 steps. The partitioned losses first: their N x N partitions make
 #: them the longer runs.
@@ -464,7 +464,7 @@ DENSE_CLOUD_JOBS = [("csc", 2048), ("csc-released", 2048), ("pointcontrast", 204
 
 
 def _dense_cloud_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
-    """``reproduce --experiment dense-clouds`` (docs/csc.md §11): the ``dense-clouds`` dataset, then for each
+    """``reproduce --experiment dense-clouds`` (docs/csc.md §10): the ``dense-clouds`` dataset, then for each
     seed the three runs of :data:`DENSE_CLOUD_JOBS` and their read-outs (:func:`_pretraining_steps`)."""
     return _pretraining_steps(out, quick, data_dir, seeds, "dense-clouds", DENSE_CLOUD_JOBS, None)
 

@@ -196,7 +196,7 @@ PRESETS = {
 PRESETS["lookalike"] = replace(PRESETS["compact"], lookalike=True)
 #: ``"dense-clouds"``: compact scans whose frame clouds are downsampled at 2 cm, Section 5.6's quantisation,
 #: instead of 4 cm: about 4x the points per frame (a pair has about 4,600 voxel matches against 1,200), for
-#: Contrastive Scene Contexts with more sampled matches than the 4 cm clouds hold (docs/csc.md section 11).
+#: Contrastive Scene Contexts with more sampled matches than the 4 cm clouds hold (docs/csc.md section 10).
 PRESETS["dense-clouds"] = replace(PRESETS["compact"], point_voxel_size=0.02)
 
 
