@@ -522,8 +522,8 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
     every model with seeds 0 .. seeds - 1 (the tables then give each row's mean and spread). ``jobs``: how many
     concurrent steps (the notebooks) run at once, each with ``cores // jobs`` torch threads (None: the
     machine's cores, at most :data:`PARALLEL_TRAININGS`; 1 runs every step after the other). ``experiment``:
-    one of :data:`EXPERIMENTS`, "main" (the main job), "lookalike" (:func:`_lookalike_steps`) or
-    "partitions" (:func:`_partition_steps`)."""
+    one of :data:`EXPERIMENTS`, "main" (the main job), "lookalike" (:func:`_lookalike_steps`), "partitions"
+    (:func:`_partition_steps`) or "dense-clouds" (:func:`_dense_cloud_steps`)."""
     from concurrent.futures import ThreadPoolExecutor
     from threading import Lock
 
