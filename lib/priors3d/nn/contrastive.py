@@ -81,7 +81,6 @@ def scene_context_partitions(xyz: torch.Tensor, scheme: str = "angular", partiti
             part = (azimuth * (bins / (2 * math.pi))).to(torch.int8).clamp_(max=bins - 1)
         if p == 8:
             part += (_distance(dx, dy, dz) >= radius).to(torch.int8) * bins
-        excluded = None
     else:
         check_positive("inner", inner)
         check_positive("outer", outer)
@@ -89,9 +88,7 @@ def scene_context_partitions(xyz: torch.Tensor, scheme: str = "angular", partiti
             raise ValueError(f"inner={inner} must be below outer={outer}")
         distance = _distance(dx, dy, dz)
         part = (distance > outer).to(torch.int8) * 2 + (dz < 0).to(torch.int8)
-        excluded = (distance <= inner) | (dz == 0)
-    if excluded is not None:
-        part.masked_fill_(excluded, -1)
+        part.masked_fill_((distance <= inner) | (dz == 0), -1)
     return part.long().fill_diagonal_(-1)
 
 
