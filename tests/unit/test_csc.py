@@ -145,30 +145,53 @@ def test_readouts_score_every_row_and_write_tables(tmp_path):
     for r in results.values():
         assert 0.0 <= r["retrieval"]["top1"] <= r["retrieval"]["within_voxel"] <= 1.0
         assert r["retrieval"]["queries"] > 0 and 0.0 <= r["probe"]["miou"] <= 1.0
+        assert 0.0 <= r["instances"]["auc"] <= 1.0 and r["instances"]["pairs"] > 0
     assert results["random init seed 0"]["retrieval"] != results["random init seed 1"]["retrieval"]
     assert read_json(tmp_path / "out" / "csc_metrics.json").keys() == results.keys()
     tables = (tmp_path / "out" / "csc_tables.md").read_text()
     assert "| random init | 2 |" in tables and "| pointcontrast seed 0 |" in tables
 
 
+def test_probe_views_take_frames_that_carry_a_cloud_and_label_each_voxel():
+    from priors3d.data.pairs import frame_instances
+    from priors3d.data.prepare import frame_point_spacing
+    from priors3d.train.csc import probe_views
+
+    scans = load_split(SAMPLE, "val")
+    scan = scans[0]
+    with_cloud = [n for n in range(scan.num_frames) if len(scan.frame_points(n))]
+    assert len(with_cloud) < scan.num_frames  # only every k-th frame carries one
+    spacing = frame_point_spacing(scan)
+    views = probe_views([scan], len(with_cloud), spacing)
+    assert len(views) == len(with_cloud)  # every frame with a cloud, none without
+    for view, labels, instances in views:
+        assert len(labels) == len(instances) == len(view.coords) and (labels > 0).any()
+    assert len(probe_views([scan], 2, spacing)) == 2
+    # each voxel takes its points' most frequent instance; the first view is frame with_cloud[0]
+    ids = frame_instances(scan, with_cloud[0])
+    assert set(views[0][2].tolist()) <= set(ids.tolist()) and (views[0][2] > 0).any() == (ids > 0).any()
+
+
 def test_readout_tables_lay_out_fig_5_3_by_variant_and_matches():
     from priors3d.train.csc import readout_tables
 
-    def row(method, variant, n, miou, within):
-        return {"method": method, "variant": variant, "num_matches": n,
+    def row(method, variant, n, miou, within, auc=0.7):
+        return {"method": method, "variant": variant, "num_matches": n, "instances": {"auc": auc},
                 "retrieval": {"top1": 0.0, "within_voxel": within}, "probe": {"miou": miou, "accuracy": 0.5}}
 
     results = {"random init seed 0": {"method": "random init", "retrieval": {"top1": 0.0, "within_voxel": 0.01},
-                                      "probe": {"miou": 0.09, "accuracy": 0.3}},
+                                      "probe": {"miou": 0.09, "accuracy": 0.3}, "instances": {"auc": 0.55}},
                "csc n=256 seed 0": row("csc n=256", "csc", 256, 0.18, 0.02),
                "csc n=256 seed 1": row("csc n=256", "csc", 256, 0.20, 0.03),
-               "csc n=1024 seed 0": row("csc n=1024", "csc", 1024, 0.21, 0.04),
+               "csc n=1024 seed 0": row("csc n=1024", "csc", 1024, 0.21, 0.04, auc=0.75),
                "pointcontrast n=256 seed 0": row("pointcontrast n=256", "pointcontrast", 256, 0.17, 0.05)}
     tables = readout_tables(results, "val")
     probe = tables.split("### probe mIoU by matches")[1].split("###")[0]
     assert "| variant | N = 256 | N = 1024 |" in probe
     assert "| csc | 19.0 (spread 2.0) | 21.0 |" in probe and "| pointcontrast | 17.0 | - |" in probe
     assert "| csc | 2.5 (spread 1.0) | 4.0 |" in tables.split("### retrieval within 1 voxel by matches")[1]
+    assert "| csc | 70.0 (spread 0.0) | 75.0 |" in tables.split("### instance grouping AUC by matches")[1]
+    assert "| random init | 1 | 0.0 | 1.0 | 9.0 | 55.0 |" in tables
     # one matches count: no grid
     single = {k: v for k, v in results.items() if "1024" not in k}
     assert "by matches per scene" not in readout_tables(single, "val")

@@ -1,10 +1,15 @@
 """Read-outs of frozen features: correspondence retrieval (top-1 and within one voxel), the linear probe,
-and the batch-statistics embedding that leaves the backbone untouched."""
+instance grouping (ROC AUC per distance band), and the batch-statistics embedding that leaves the backbone
+untouched."""
 
+import itertools
+
+import numpy as np
 import pytest
 import torch
 
-from priors3d.eval.features import batch_statistics_embedding, correspondence_retrieval, linear_probe
+from priors3d.eval.features import (batch_statistics_embedding, correspondence_retrieval, instance_grouping,
+                                    linear_probe, roc_auc)
 from priors3d.nn.sparse import SparseTensor
 from priors3d.nn.sparse_unet import SparseResUNet
 
@@ -73,3 +78,43 @@ def test_batch_statistics_embedding_leaves_the_backbone_as_it_was():
     assert not net.training and all(torch.equal(before[k], v) for k, v in net.state_dict().items())
     # per-view statistics: a view's features do not depend on another view seen before
     torch.testing.assert_close(embed(view), out)
+
+
+def test_roc_auc_counts_ordered_pairs_with_ties_as_half():
+    rng = np.random.default_rng(4)
+    scores = rng.integers(0, 5, 60).astype(float)  # many ties
+    positive = rng.random(60) < 0.4
+    pos, neg = scores[positive], scores[~positive]
+    by_hand = np.mean([1.0 if a > b else 0.5 if a == b else 0.0 for a, b in itertools.product(pos, neg)])
+    assert roc_auc(scores, positive) == pytest.approx(by_hand, abs=1e-12)
+    assert roc_auc([3.0, 2.0, 1.0], [True, True, False]) == 1.0 and roc_auc([1.0, 2.0], [True, False]) == 0.0
+    assert np.isnan(roc_auc([1.0, 2.0], [True, True]))
+
+
+def two_objects_view(feats_of_instance):
+    """Two 6-voxel objects side by side along x (ids 1 and 2), a wall voxel (id 0) beyond them."""
+    instances = torch.tensor([1] * 6 + [2] * 6 + [0])
+    coords = torch.zeros(13, 4, dtype=torch.int64)
+    coords[:, 1] = torch.arange(13)
+    return SparseTensor(coords, feats_of_instance(instances)), instances
+
+
+def test_instance_grouping_rewards_features_that_name_the_object_not_its_place():
+    edges = [0, 2, 4, 8, 16]
+    one_hot = two_objects_view(lambda ids: torch.nn.functional.one_hot(ids, 3).float())
+    r = instance_grouping(features_of, [one_hot], edges)
+    assert r["auc"] == 1.0 and r["pairs"] == 66 and r["same"] == pytest.approx(30 / 66)  # the wall voxel is left out
+    assert np.isnan(r["bands"][3])  # beyond 8 voxels every pair of the two objects is on two of them
+    # features that only say where a voxel is (x mod 4 as one of four unit vectors): a pair's score is set by
+    # its distance, so within bands one voxel wide they cannot tell one object from two; one wide band can
+    place = two_objects_view(lambda ids: torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[
+        torch.arange(13) % 4])
+    assert instance_grouping(features_of, [place], range(13))["auc"] == 0.5
+    assert instance_grouping(features_of, [place], [0, 12])["auc"] != 0.5
+    # two chairs of one class with the class's feature: features that name the class do not group instances
+    same_class = two_objects_view(lambda ids: torch.ones(len(ids), 4))
+    assert instance_grouping(features_of, [same_class], edges)["auc"] == 0.5
+    with pytest.raises(ValueError, match="band_edges"):
+        instance_grouping(features_of, [one_hot], [2, 1])
+    with pytest.raises(ValueError, match="no view"):
+        instance_grouping(features_of, [(one_hot[0], torch.zeros(13, dtype=torch.int64))], edges)

@@ -81,3 +81,22 @@ def test_frame_labels_are_the_nearest_labelled_voxel_within_one_voxel(scans):
         d = np.linalg.norm(centres - points[p], axis=1)
         expected = scan.semantic[tuple(labelled[d.argmin()])] if d.min() <= scan.grid.voxel_size else 0
         assert labels[p] == expected
+
+
+def test_frame_instances_read_the_instance_of_the_same_nearest_labelled_voxel(scans):
+    from priors3d.data.pairs import frame_instances, frame_labels
+
+    scan = scans[0]
+    n = next(f for f in range(scan.num_frames) if len(scan.frame_points(f)))
+    ids, labels = frame_instances(scan, n), frame_labels(scan, n)
+    assert ids.shape == labels.shape and ids.dtype == np.int64
+    on_object = ids > 0
+    assert on_object.any() and (labels[on_object] == scan.instance_classes[ids[on_object] - 1]).all()
+    assert (ids[labels <= 2] == 0).all()  # wall and floor are no instance
+    labelled = np.argwhere(scan.semantic > 0)
+    centres = scan.grid.index_centers(labelled)
+    points = scan.frame_points(n).astype(np.float64)
+    for p in np.linspace(0, len(points) - 1, 20).astype(int):
+        d = np.linalg.norm(centres - points[p], axis=1)
+        expected = scan.instance[tuple(labelled[d.argmin()])] if d.min() <= scan.grid.voxel_size else 0
+        assert ids[p] == expected

@@ -32,8 +32,8 @@ from ..validation import check_positive
 from .prepare import MIN_OVERLAP, FramePair, frame_point_spacing, scan_frame_pairs
 from .scan import Scan
 
-__all__ = ["MATCH_RADIUS_SPACINGS", "MAX_TILT", "PairSample", "frame_colors", "frame_labels", "random_view_transform",
-           "match_points", "FramePairDataset"]
+__all__ = ["MATCH_RADIUS_SPACINGS", "MAX_TILT", "PairSample", "frame_colors", "frame_labels", "frame_instances",
+           "random_view_transform", "match_points", "FramePairDataset"]
 
 #: Matching radius in point spacings (the public code: 1.5 voxels).
 MATCH_RADIUS_SPACINGS = 1.5
@@ -80,20 +80,37 @@ def frame_colors(scan: Scan, n: int) -> np.ndarray:
     return scan.color[n][rows, cols]
 
 
+def _nearest_labelled_voxel(scan: Scan, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each point of frame ``n``'s cloud, the (3,) index of the nearest voxel with a semantic label
+    within one voxel size: (P_n,) bool found, (F, 3) int64 indices of the found points' voxels."""
+    points = scan.frame_points(n).astype(np.float64)
+    labelled = np.argwhere(scan.semantic > 0)
+    if len(points) == 0 or len(labelled) == 0:
+        return np.zeros(len(points), bool), np.zeros((0, 3), np.int64)
+    distance, nearest = cKDTree(scan.grid.index_centers(labelled)).query(
+        points, distance_upper_bound=float(scan.grid.voxel_size))
+    found = np.isfinite(distance)
+    return found, labelled[nearest[found]]
+
+
 def frame_labels(scan: Scan, n: int) -> np.ndarray:
     """(P_n,) int64 semantic id of each point of frame ``n``'s cloud: the id of the nearest labelled voxel
     centre of ``scan.semantic`` within one voxel size, 0 (void) where there is none. Pre-training never reads
     labels; the linear probe of the pre-trained features does."""
-    points = scan.frame_points(n).astype(np.float64)
-    labelled = np.argwhere(scan.semantic > 0)
-    if len(points) == 0 or len(labelled) == 0:
-        return np.zeros(len(points), np.int64)
-    distance, nearest = cKDTree(scan.grid.index_centers(labelled)).query(
-        points, distance_upper_bound=float(scan.grid.voxel_size))
-    found = np.isfinite(distance)
-    labels = np.zeros(len(points), np.int64)
-    labels[found] = scan.semantic[tuple(labelled[nearest[found]].T)]
+    found, voxels = _nearest_labelled_voxel(scan, n)
+    labels = np.zeros(len(found), np.int64)
+    labels[found] = scan.semantic[tuple(voxels.T)]
     return labels
+
+
+def frame_instances(scan: Scan, n: int) -> np.ndarray:
+    """(P_n,) int64 instance id of each point of frame ``n``'s cloud: ``scan.instance`` at the same nearest
+    labelled voxel as :func:`frame_labels`, 0 where that voxel belongs to no instance (walls, floor) or there
+    is none. For the instance read-out of the pre-trained features."""
+    found, voxels = _nearest_labelled_voxel(scan, n)
+    ids = np.zeros(len(found), np.int64)
+    ids[found] = scan.instance[tuple(voxels.T)]
+    return ids
 
 
 def _rotation(axis: int, angle: float) -> np.ndarray:

@@ -30,14 +30,14 @@ from tqdm.auto import tqdm
 
 from ..classes import CLASSES
 from ..data.datasets import load_split
-from ..data.pairs import FramePairDataset, frame_colors, frame_labels, random_view_transform
+from ..data.pairs import FramePairDataset, frame_colors, frame_instances, frame_labels, random_view_transform
 from ..data.prepare import MIN_OVERLAP, frame_point_spacing
 from ..data.scan import Scan
-from ..eval.features import batch_statistics_embedding, correspondence_retrieval, linear_probe
+from ..eval.features import batch_statistics_embedding, correspondence_retrieval, instance_grouping, linear_probe
 from ..geometry.camera import transform_points
 from ..io import atomic_write_text, write_json
 from ..models.csc import STAGES, ContrastiveSceneContexts, CSCConfig, pair_views
-from ..nn.sparse import voxelize
+from ..nn.sparse import SparseTensor, voxelize
 from ..validation import check_int
 from .checkpoint import load_checkpoint, seeded_path
 from .detector import Recipe, train_on_chunks
@@ -48,6 +48,10 @@ __all__ = ["CHECKPOINT_KIND", "VARIANTS", "CSCRecipe", "RECIPES", "checkpoint_pa
 
 #: The kind recorded in pre-training checkpoints (:mod:`priors3d.train.checkpoint`).
 CHECKPOINT_KIND = "csc"
+
+#: Distance bands (metres) of the instance read-out (:func:`~priors3d.eval.features.instance_grouping`):
+#: object voxel pairs up to 1 m apart, in bands of 12.5 cm.
+INSTANCE_BANDS_M = tuple(np.linspace(0.0, 1.0, 9))
 
 #: variant name -> the :class:`CSCConfig` fields it sets.
 VARIANTS = {
@@ -170,26 +174,36 @@ def load_csc(path, device="cpu") -> ContrastiveSceneContexts:
 
 
 def probe_views(scans: list[Scan], frames_per_scan: int, voxel_size: float, seed: int = 0) -> list[tuple]:
-    """Single frames for the linear probe: ``frames_per_scan`` frames spread over each scan, each moved by a
-    random rigid transform (as in pre-training), voxelised with its colours (RGB / 255 - 0.5). Returns a list
-    of (SparseTensor, (N,) int64 voxel labels: the most frequent :func:`~priors3d.data.pairs.frame_labels`
-    id of its points)."""
+    """Single frames for the linear probe and the instance read-out: ``frames_per_scan`` of the frames that
+    carry a point cloud (every ``point_frame_stride``-th frame), spread over each scan, each moved by a random
+    rigid transform (as in pre-training), voxelised with its colours (RGB / 255 - 0.5). Returns a list of
+    (SparseTensor, (N,) int64 voxel labels, (N,) int64 voxel instance ids): the most frequent
+    :func:`~priors3d.data.pairs.frame_labels` and :func:`~priors3d.data.pairs.frame_instances` id of the
+    voxel's points."""
     check_int("frames_per_scan", frames_per_scan, 1)
     rng = np.random.default_rng(seed)
     views = []
     for scan in scans:
-        for n in np.linspace(0, scan.num_frames - 1, min(frames_per_scan, scan.num_frames)).round().astype(int):
+        if scan.point_offsets is None:
+            raise ValueError(f"scan {scan.name!r} carries no per-frame point clouds; the probe views need them")
+        with_cloud = np.flatnonzero(np.diff(scan.point_offsets) > 0)
+        for n in with_cloud[np.linspace(0, len(with_cloud) - 1, min(frames_per_scan, len(with_cloud))).round().astype(int)]:
             xyz = scan.frame_points(int(n)).astype(np.float64)
-            if len(xyz) == 0:
-                continue
             points = torch.from_numpy(transform_points(xyz, random_view_transform(xyz, rng))).float()
             colors = torch.from_numpy(frame_colors(scan, int(n)) / 255.0 - 0.5).float()
             view, inverse = voxelize(points, voxel_size, colors)
-            counts = torch.zeros(len(view.coords), len(CLASSES), dtype=torch.int64)
-            counts.index_put_((inverse, torch.from_numpy(frame_labels(scan, int(n)))),
-                              torch.ones(len(inverse), dtype=torch.int64), accumulate=True)
-            views.append((view, counts.argmax(1)))
+            views.append((view, _voxel_mode(inverse, frame_labels(scan, int(n)), len(view.coords)),
+                          _voxel_mode(inverse, frame_instances(scan, int(n)), len(view.coords))))
     return views
+
+
+def _voxel_mode(inverse: torch.Tensor, point_ids: np.ndarray, num_voxels: int) -> torch.Tensor:
+    """(V,) int64 most frequent of the points' ``point_ids`` (P,) in each voxel (``inverse``: (P,) voxel of
+    each point); ties go to the smaller id."""
+    counts = torch.zeros(num_voxels, int(point_ids.max(initial=0)) + 1, dtype=torch.int64)
+    counts.index_put_((inverse, torch.from_numpy(point_ids)), torch.ones(len(inverse), dtype=torch.int64),
+                      accumulate=True)
+    return counts.argmax(1)
 
 
 def retrieval_views(scans: list[Scan], pairs: int, voxel_size: float, seed: int = 0,
@@ -209,10 +223,22 @@ def retrieval_views(scans: list[Scan], pairs: int, voxel_size: float, seed: int 
 
 def _probe(embed, train_views, test_views, seed: int) -> dict:
     def stack(views):
-        return torch.cat([embed(v) for v, _ in views]), torch.cat([labels for _, labels in views])
+        return torch.cat([embed(v) for v, _, _ in views]), torch.cat([labels for _, labels, _ in views])
 
     (xtr, ytr), (xte, yte) = stack(train_views), stack(test_views)
     return linear_probe(xtr, ytr, xte, yte, len(CLASSES), seed=seed)
+
+
+def _once_per_view(embed):
+    """``embed`` computed once per view object (the probe and the instance read-out share the held-out views)."""
+    cache = {}
+
+    def cached(view: SparseTensor) -> torch.Tensor:
+        if id(view) not in cache:
+            cache[id(view)] = (view, embed(view))  # the view is kept so that its id stays unique
+        return cache[id(view)][1]
+
+    return cached
 
 
 def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast", "csc"), seeds=(0,),
@@ -227,7 +253,8 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
     other values add " n=<N>" / " t=<T>" to the row and its method). Retrieval on ``retrieval_pairs`` frame pairs of ``split`` (overlap at least
     ``min_overlap``); the probe
     trained on ``probe_frames`` frames of each of the first ``probe_scans`` train scans and scored on as many
-    frames of every ``split`` scan. A pre-trained row also records its ``variant`` (with " t=<T>") and
+    frames of every ``split`` scan; the instance read-out on the same held-out frames (pairs up to 1 m apart,
+    :data:`INSTANCE_BANDS_M`). A pre-trained row also records its ``variant`` (with " t=<T>") and
     ``num_matches``. Writes ``<out_dir>/csc_metrics.json`` (per row) and ``csc_tables.md``
     (:func:`readout_tables`); returns the per-row dict. ``device``:
     where the networks embed the views (the probe and the scores run on the CPU).
@@ -253,12 +280,15 @@ def evaluate_pretraining(data_dir, models_dir, out_dir, variants=("pointcontrast
                     path = checkpoint_path(models_dir, variant, k, n, t)
                     if path.exists():
                         rows.append((f"{method} seed {k}", method, lambda p=path: load_csc(p, device), setting))
+    instance_views = [(view, instances) for view, _, instances in test_views]
+    band_edges = np.asarray(INSTANCE_BANDS_M) / voxel_size
     results = {}
     for name, method, make, setting in tqdm(rows, desc="read-outs", disable=not progress):
-        embed = batch_statistics_embedding(make().backbone)
+        embed = _once_per_view(batch_statistics_embedding(make().backbone))
         results[name] = {"method": method, **setting,
                          "retrieval": correspondence_retrieval(embed, pair_data),
-                         "probe": _probe(embed, train_views, test_views, seed=0)}
+                         "probe": _probe(embed, train_views, test_views, seed=0),
+                         "instances": instance_grouping(embed, instance_views, band_edges)}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "csc_metrics.json", results)
     atomic_write_text(out / "csc_tables.md", readout_tables(results, split))
@@ -271,15 +301,16 @@ def _summary(values: list[float]) -> str:
 
 
 def _matches_grids(results: dict) -> list[str]:
-    """Fig. 5.3's layout: variant x matches per scene, probe mIoU and retrieval within one voxel, mean (spread)
-    over seeds; [] unless the pre-trained rows span two or more ``num_matches``."""
+    """Fig. 5.3's layout: variant x matches per scene, probe mIoU, retrieval within one voxel and instance
+    grouping AUC, mean (spread) over seeds; [] unless the pre-trained rows span two or more ``num_matches``."""
     trained = [r for r in results.values() if "num_matches" in r]
     counts = sorted({r["num_matches"] for r in trained})
     if len(counts) < 2:
         return []
     lines = []
     for title, score in (("probe mIoU", lambda r: r["probe"]["miou"]),
-                         ("retrieval within 1 voxel", lambda r: r["retrieval"]["within_voxel"])):
+                         ("retrieval within 1 voxel", lambda r: r["retrieval"]["within_voxel"]),
+                         ("instance grouping AUC", lambda r: r["instances"]["auc"])):
         lines += ["", f"### {title} by matches per scene (mean over seeds, spread: max - min)\n",
                   "| variant | " + " | ".join(f"N = {n}" for n in counts) + " |", "|---|" + "---:|" * len(counts)]
         for variant in dict.fromkeys(r["variant"] for r in trained):
@@ -289,20 +320,26 @@ def _matches_grids(results: dict) -> list[str]:
 
 
 def readout_tables(results: dict, split: str) -> str:
-    """Markdown: every row's retrieval and probe, then each method's mean and spread (max - min) over seeds,
-    and with rows of several ``num_matches`` the variant x matches grids of Fig. 5.3. ``results``: the dict
-    :func:`evaluate_pretraining` returns (or several of its ``csc_metrics.json`` merged, e.g. one per seed)."""
-    lines = [f"### Frozen features on {split} scans: correspondence retrieval and linear probe (%)\n",
-             "| row | retrieval top-1 | retrieval within 1 voxel | probe mIoU | probe accuracy |", "|---|---:|---:|---:|---:|"]
+    """Markdown: every row's retrieval, probe and instance grouping, then each method's mean and spread (max -
+    min) over seeds, and with rows of several ``num_matches`` the variant x matches grids of Fig. 5.3.
+    ``results``: the dict :func:`evaluate_pretraining` returns (or several of its ``csc_metrics.json`` merged,
+    e.g. one per seed)."""
+    lines = [f"### Frozen features on {split} scans: correspondence retrieval, linear probe and instance grouping (%)\n",
+             "| row | retrieval top-1 | retrieval within 1 voxel | probe mIoU | probe accuracy | instance AUC |",
+             "|---|---:|---:|---:|---:|---:|"]
     for name, r in results.items():
         lines.append(f"| {name} | {100 * r['retrieval']['top1']:.1f} | {100 * r['retrieval']['within_voxel']:.1f} | "
-                     f"{100 * r['probe']['miou']:.1f} | {100 * r['probe']['accuracy']:.1f} |")
+                     f"{100 * r['probe']['miou']:.1f} | {100 * r['probe']['accuracy']:.1f} | "
+                     f"{100 * r['instances']['auc']:.1f} |")
     lines += ["", f"### Mean over seeds (spread: max - min), {split} scans\n",
-              "| method | seeds | retrieval top-1 | retrieval within 1 voxel | probe mIoU |", "|---|---:|---:|---:|---:|"]
+              "| method | seeds | retrieval top-1 | retrieval within 1 voxel | probe mIoU | instance AUC |",
+              "|---|---:|---:|---:|---:|---:|"]
     methods = dict.fromkeys(r["method"] for r in results.values())
     for method in methods:
         rs = [r for r in results.values() if r["method"] == method]
         lines.append(f"| {method} | {len(rs)} | {_summary([r['retrieval']['top1'] for r in rs])} | "
                      f"{_summary([r['retrieval']['within_voxel'] for r in rs])} | "
-                     f"{_summary([r['probe']['miou'] for r in rs])} |")
+                     f"{_summary([r['probe']['miou'] for r in rs])} | {_summary([r['instances']['auc'] for r in rs])} |")
+    lines.append("\nInstance AUC: how well the dot product of two object voxels' features tells one object from two "
+                 "(pairs up to 1 m apart, scored within 12.5 cm distance bands; 50 = chance).")
     return "\n".join(lines + _matches_grids(results)) + "\n"
