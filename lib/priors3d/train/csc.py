@@ -187,7 +187,8 @@ def probe_views(scans: list[Scan], frames_per_scan: int, voxel_size: float, seed
         if scan.point_offsets is None:
             raise ValueError(f"scan {scan.name!r} carries no per-frame point clouds; the probe views need them")
         with_cloud = np.flatnonzero(np.diff(scan.point_offsets) > 0)
-        for n in with_cloud[np.linspace(0, len(with_cloud) - 1, min(frames_per_scan, len(with_cloud))).round().astype(int)]:
+        chosen = np.linspace(0, len(with_cloud) - 1, min(frames_per_scan, len(with_cloud))).round().astype(int)
+        for n in with_cloud[chosen]:
             xyz = scan.frame_points(int(n)).astype(np.float64)
             points = torch.from_numpy(transform_points(xyz, random_view_transform(xyz, rng))).float()
             colors = torch.from_numpy(frame_colors(scan, int(n)) / 255.0 - 0.5).float()
