@@ -411,6 +411,8 @@ def _train_csc(args) -> int:
         recipe = RECIPES[args.preset]
         if args.steps is not None:
             recipe = dataclasses.replace(recipe, steps=_stage_steps(args.steps, STAGES))
+        if args.lr is not None:
+            recipe = dataclasses.replace(recipe, lr=args.lr)
         for variant in names:
             s = train_csc(_data_dir(args), args.out, variant=variant, recipe=recipe, seed=args.seed,
                           num_matches=args.num_matches, temperature=args.temperature, resume=args.resume,
@@ -693,6 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
     csc.add_argument("--num-matches", type=int, default=None, help="matched voxels sampled per scene (default 1024)")
     csc.add_argument("--temperature", type=float, default=None,
                      help="PointInfoNCE temperature (default 0.4, the released scripts'; the paper's configs: 0.07)")
+    csc.add_argument("--lr", type=float, default=None,
+                     help="SGD learning rate (default the preset's, 0.1 as the public code; the checkpoint name does "
+                          "not record it, so give each rate its own --out)")
     csc.set_defaults(run=_train_csc)
 
     evaluate = sub.add_parser("eval", help="evaluate a trained model")

@@ -121,6 +121,20 @@ def test_pretraining_trains_resumes_bit_identically_and_loads(tmp_path, monkeypa
         train_csc(SAMPLE, tmp_path / "c", variant="csc-p3", recipe=recipe, progress=False)
 
 
+def test_train_csc_takes_its_learning_rate_from_the_command_line(tmp_path, capsys):
+    from priors3d.cli import main
+    from priors3d.train.checkpoint import load_checkpoint
+    from priors3d.train.csc import checkpoint_path
+
+    args = ["train", "csc", "--data-dir", str(SAMPLE), "--out", str(tmp_path), "--preset", "quick", "--steps", "1",
+            "--variant", "pointcontrast", "--no-progress"]
+    assert main(args + ["--lr", "0.05"]) == 0
+    state = load_checkpoint(checkpoint_path(tmp_path, "pointcontrast"), kind="csc")
+    assert state["config"]["recipe"]["lr"] == 0.05
+    assert main(args + ["--lr", "-1", "--force"]) == 2
+    assert "lr=-1.0 must be a positive" in capsys.readouterr().err
+
+
 def test_the_learning_rate_decays_by_0_99_every_hundredth_of_the_run():
     from priors3d.train.csc import CSCRecipe
 

@@ -17,7 +17,7 @@ from typing import ClassVar
 
 import torch
 
-from ..validation import check_int
+from ..validation import check_int, check_positive
 from ..nn.frame_features import FrameFeatureCache
 from .distributed import item_positions, sampling_seed
 from .enet import encoder_for, load_enet
@@ -56,6 +56,7 @@ class Recipe:
         stages_from_steps(self.STAGES, self.steps)  # one positive length per stage
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer={self.optimizer!r}; expected one of {OPTIMIZERS}")
+        check_positive("lr", self.lr)
         check_int("lr_decay_steps", self.lr_decay_steps, 0)
         check_int("batch_size", self.batch_size, 1)
         check_int("checkpoint_every", self.checkpoint_every, 1)
