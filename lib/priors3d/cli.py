@@ -18,6 +18,7 @@ Commands:
     eval revealnet  evaluate trained RevealNet variants on whole test scans: completion, detection, segmentation AP
     train csc       pre-train PointContrast / Contrastive Scene Contexts on frame pairs, no labels (resumable)
     eval csc        frozen pre-trained features against random init: correspondence retrieval, linear probe
+    eval finetune   pre-trained backbones against random init, fine-tuned with few labelled points per scene
     eval-instances  instance AP of a ScanNet-benchmark-format prediction folder against a GT folder
 """
 
@@ -447,6 +448,29 @@ def _eval_csc(args) -> int:
     return 0
 
 
+def _eval_finetune(args) -> int:
+    from .train.csc import VARIANTS
+    from .train.finetune import RECIPES, finetune_readout, finetune_tables
+
+    try:
+        variants = _variant_names(args.variant, VARIANTS)
+        if args.preset not in RECIPES:
+            raise ValueError(f"--preset={args.preset!r}; expected one of {sorted(RECIPES)}")
+        recipe = RECIPES[args.preset]
+        if args.steps is not None:
+            recipe = dataclasses.replace(recipe, steps=(args.steps,))
+        results = finetune_readout(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),
+                                   random_seeds=tuple(args.random_seeds), points_per_scene=tuple(args.points),
+                                   recipe=recipe, split=args.split, train_scans=args.train_scans,
+                                   progress=not args.no_progress, device=_training_device(args.device))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(finetune_tables(results, args.split))
+    print(f"tables: {Path(args.out) / 'finetune_tables.md'}")
+    return 0
+
+
 def _eval_sis(args) -> int:
     from .train.sis import VARIANTS, evaluate_variants
 
@@ -727,6 +751,26 @@ def build_parser() -> argparse.ArgumentParser:
     ecsc.add_argument("--no-progress", action="store_true")
     ecsc.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
     ecsc.set_defaults(run=_eval_csc)
+
+    eft = eval_sub.add_parser("finetune", help="fine-tune pre-trained backbones and random init for semantic "
+                                               "segmentation with few labelled points per scene (Section 5.4)")
+    eft.add_argument("--preset", default="compact", help="dataset folder and recipe: compact or quick")
+    eft.add_argument("--data-dir", default=None, help="dataset folder (default as for train csc)")
+    eft.add_argument("--models", default="results/models", help="folder with csc_<variant>.pt")
+    eft.add_argument("--out", default="results/finetune",
+                     help="folder for finetune_metrics.json (resumed row by row) and finetune_tables.md")
+    eft.add_argument("--variant", default="pointcontrast,csc", help="'all' or a comma-separated list of variants")
+    eft.add_argument("--seeds", type=int, nargs="*", default=[0], metavar="SEED", help="pre-training seeds")
+    eft.add_argument("--random-seeds", type=int, nargs="*", default=[0], metavar="SEED",
+                     help="seeds of the randomly initialised networks fine-tuned as the baseline")
+    eft.add_argument("--points", type=int, nargs="*", default=[20, 200], metavar="K",
+                     help="labelled points per train scan, one row set each (0: every point)")
+    eft.add_argument("--steps", type=int, default=None, help="fine-tuning steps (default: the preset's, 300)")
+    eft.add_argument("--train-scans", type=int, default=None, help="the first N train scans only (default: all)")
+    eft.add_argument("--split", default="val", choices=("val", "test"))
+    eft.add_argument("--no-progress", action="store_true")
+    eft.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
+    eft.set_defaults(run=_eval_finetune)
 
     ev = sub.add_parser("eval-instances", help="instance AP@0.25/0.5 of benchmark-format prediction files")
     ev.add_argument("--pred", type=Path, required=True, help="folder with <scene>.txt prediction files")

@@ -5,7 +5,8 @@ A scan at 2-5 cm occupies a few per cent of its bounding grid, so the networks o
 convolve only the occupied voxels. The pieces, each usable on its own:
 
 - :class:`SparseTensor`: integer voxel coordinates ``(N, 4)`` = (batch, x, y, z) and features ``(N, C)``.
-- :func:`voxelize`: points to a sparse tensor (features averaged per voxel) and the map back to points.
+- :func:`voxelize`: points to a sparse tensor (features averaged per voxel) and the map back to points;
+  :func:`voxel_mode`: per-point ids (labels, instances) to the most frequent id of each voxel.
 - :func:`coordinate_keys` and :class:`CoordinateIndex`: each coordinate's row found in a dense table over
   the bounding box, or, for a box too large for one, by binary search in the sorted packed keys (the role a
   hash table plays in MinkowskiEngine and spconv).
@@ -36,7 +37,7 @@ from torch import nn
 
 from ..validation import check_int, check_positive
 
-__all__ = ["SparseTensor", "CoordinateIndex", "coordinate_keys", "voxelize", "kernel_offsets",
+__all__ = ["SparseTensor", "CoordinateIndex", "coordinate_keys", "voxelize", "voxel_mode", "kernel_offsets",
            "SubmanifoldConv3d", "SparseConv3d", "SparseConvTranspose3d", "SparseBatchNorm", "SparseReLU",
            "global_pool", "AXIS_BITS", "DENSE_TABLE_CELLS", "TABLE_MARGIN"]
 
@@ -224,6 +225,19 @@ def voxelize(points: torch.Tensor, voxel_size: float, feats: torch.Tensor | None
     counts = torch.bincount(inverse, minlength=len(keys)).to(feats.dtype)
     means = feats.new_zeros((len(keys), feats.shape[1])).index_add(0, inverse, feats) / counts[:, None]
     return SparseTensor(coords[first], means), inverse
+
+
+def voxel_mode(inverse: torch.Tensor, point_ids, num_voxels: int) -> torch.Tensor:
+    """(V,) int64 most frequent of the points' non-negative ``point_ids`` (P,) (numpy or torch) in each voxel;
+    ``inverse``: (P,) voxel row of each point (:func:`voxelize`). Ties go to the smaller id; a voxel without
+    points gets 0."""
+    ids = torch.as_tensor(point_ids, dtype=torch.int64, device=inverse.device)
+    if ids.shape != inverse.shape:
+        raise ValueError(f"point_ids must be ({len(inverse)},) like inverse, got {tuple(ids.shape)}")
+    counts = torch.zeros(num_voxels, int(ids.max()) + 1 if len(ids) else 1, dtype=torch.int64, device=inverse.device)
+    counts.index_put_((inverse, ids), torch.ones(len(inverse), dtype=torch.int64, device=inverse.device),
+                      accumulate=True)
+    return counts.argmax(1)
 
 
 def kernel_offsets(kernel: int, centred: bool = True) -> torch.Tensor:

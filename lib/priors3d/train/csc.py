@@ -37,7 +37,7 @@ from ..eval.features import batch_statistics_embedding, correspondence_retrieval
 from ..geometry.camera import transform_points
 from ..io import atomic_write_text, write_json
 from ..models.csc import STAGES, ContrastiveSceneContexts, CSCConfig, pair_views
-from ..nn.sparse import SparseTensor, voxelize
+from ..nn.sparse import SparseTensor, voxel_mode, voxelize
 from ..validation import check_int
 from .checkpoint import load_checkpoint, seeded_path
 from .detector import Recipe, train_on_chunks
@@ -193,18 +193,9 @@ def probe_views(scans: list[Scan], frames_per_scan: int, voxel_size: float, seed
             points = torch.from_numpy(transform_points(xyz, random_view_transform(xyz, rng))).float()
             colors = torch.from_numpy(frame_colors(scan, int(n)) / 255.0 - 0.5).float()
             view, inverse = voxelize(points, voxel_size, colors)
-            views.append((view, _voxel_mode(inverse, frame_labels(scan, int(n)), len(view.coords)),
-                          _voxel_mode(inverse, frame_instances(scan, int(n)), len(view.coords))))
+            views.append((view, voxel_mode(inverse, frame_labels(scan, int(n)), len(view.coords)),
+                          voxel_mode(inverse, frame_instances(scan, int(n)), len(view.coords))))
     return views
-
-
-def _voxel_mode(inverse: torch.Tensor, point_ids: np.ndarray, num_voxels: int) -> torch.Tensor:
-    """(V,) int64 most frequent of the points' ``point_ids`` (P,) in each voxel (``inverse``: (P,) voxel of
-    each point); ties go to the smaller id."""
-    counts = torch.zeros(num_voxels, int(point_ids.max(initial=0)) + 1, dtype=torch.int64)
-    counts.index_put_((inverse, torch.from_numpy(point_ids)), torch.ones(len(inverse), dtype=torch.int64),
-                      accumulate=True)
-    return counts.argmax(1)
 
 
 def retrieval_views(scans: list[Scan], pairs: int, voxel_size: float, seed: int = 0,

@@ -45,13 +45,13 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..validation import check_int
+from ..validation import check_int, check_positive
 from ..io import write_json
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .distributed import LossModule, average_losses, parameters_agree, ranks
 
 __all__ = ["Stage", "stages_from_steps", "stage_of", "ConstantThenDecay", "WarmupCosine", "Cosine", "StepDecay",
-           "TrainingResult",
+           "PolyDecay", "TrainingResult",
            "CheckpointExistsError", "check_checkpoint_free", "dataset_item", "run_training", "autocast_context",
            "write_training_summary"]
 
@@ -142,6 +142,26 @@ class Cosine:
 
     def to_dict(self) -> dict:
         return {"schedule": "cosine", "lr": self.lr, "total": self.total, "lr_min": self.lr_min}
+
+
+@dataclass(frozen=True)
+class PolyDecay:
+    """``lr * (1 - step / total) ** power``: the polynomial decay to zero of the public CSC fine-tuning
+    (``PolyLR``, power 0.9)."""
+
+    lr: float
+    total: int
+    power: float = 0.9
+
+    def __post_init__(self):
+        check_int("total", self.total, 1)
+        check_positive("power", self.power)
+
+    def __call__(self, step: int) -> float:
+        return self.lr * (1.0 - min(step, self.total) / self.total) ** self.power
+
+    def to_dict(self) -> dict:
+        return {"schedule": "poly", "lr": self.lr, "total": self.total, "power": self.power}
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,192 @@
+"""Fine-tuning with few labelled points: the measure Chapter 5 judges pre-training by (Section 5.4, "limited
+annotations"), in miniature, for datasets made by ``make-data``.
+
+A pre-trained backbone (``train csc``) becomes a semantic segmenter
+(:meth:`~priors3d.models.segmenter.SparseSegmenter.from_pretrained`) and is fine-tuned, every weight
+training, on the train split's frames with ``points_per_scene`` labelled points per scan
+(:class:`~priors3d.data.labelled.LabelledFrameDataset`); the same network from a random initialisation is
+the baseline. The recipe is the public fine-tuning's (SGD, lr 0.1, momentum 0.9, weight decay 1e-4,
+polynomial decay with power 0.9) on a shorter run. Each network is scored by the mIoU of its predictions on
+the held-out frames the linear probe reads (:func:`~priors3d.train.csc.probe_views`), BatchNorm with its
+running statistics; void is never predicted and not scored.
+
+:func:`finetune_readout` runs every (initialisation, label budget) row and writes each row's scores as soon
+as it is done: an interrupted read-out resumes at the first row it has not written.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..classes import CLASSES
+from ..data.datasets import load_split
+from ..data.labelled import LabelledFrameDataset
+from ..data.prepare import frame_point_spacing
+from ..eval.semantic import confusion_matrix, pixel_accuracy, semantic_iou
+from ..io import atomic_write_text, read_json, write_json
+from ..models.segmenter import STAGES, SegmenterConfig, SparseSegmenter
+from ..validation import check_int, check_positive
+from .csc import _check_variant, _summary, checkpoint_path, load_csc, probe_views
+from .detector import Recipe, train_on_chunks
+from .loop import PolyDecay, TrainingResult
+
+__all__ = ["CHECKPOINT_KIND", "FinetuneRecipe", "RECIPES", "finetune_segmenter", "segmentation_scores",
+           "finetune_readout", "finetune_tables"]
+
+#: The kind recorded in fine-tuning checkpoints.
+CHECKPOINT_KIND = "finetune"
+
+
+@dataclass(frozen=True)
+class FinetuneRecipe(Recipe):
+    """Steps, optimiser and batch of one fine-tuning (:class:`~priors3d.train.detector.Recipe`): the public
+    code's SGD (lr 0.1, momentum 0.9, weight decay 1e-4) with ``PolyLR`` (``lr (1 - t / T) ** power``);
+    ``batch_size`` frames per step (the public code: 48 scenes over 8 GPUs). ``lr_decay_steps`` is unused."""
+
+    STAGES: ClassVar[tuple] = STAGES
+    MIXED_PRECISION: ClassVar[bool] = False
+
+    steps: tuple = (300,)
+    optimizer: str = "sgd"
+    lr: float = 0.1
+    lr_decay_steps: int = 0
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    batch_size: int = 4
+    power: float = 0.9
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_positive("power", self.power)
+
+    def schedule(self) -> PolyDecay:
+        return PolyDecay(self.lr, int(sum(self.steps)), self.power)
+
+
+RECIPES = {"compact": FinetuneRecipe(), "quick": FinetuneRecipe(steps=(4,), batch_size=2, checkpoint_every=2)}
+
+
+def finetune_segmenter(model: SparseSegmenter, dataset: LabelledFrameDataset, recipe: FinetuneRecipe, *,
+                       seed: int, checkpoint=None, config: dict | None = None, resume: bool = False,
+                       overwrite: bool = False, progress: bool = True, desc: str = "fine-tune",
+                       device="cpu") -> TrainingResult:
+    """Fine-tune ``model`` on ``dataset`` with ``recipe`` through the shared loop (``recipe.batch_size`` frames
+    per step, item order seeded by ``seed``); ``checkpoint`` (None: none) is written and resumed as every
+    trainer's."""
+    config = {"model": model.config.to_dict(), "recipe": recipe.to_dict(), "seed": seed, **(config or {})}
+    return train_on_chunks(model, dataset, recipe, stages=recipe.stages(), seed=seed, device=device,
+                           kind=CHECKPOINT_KIND, config=config, checkpoint=checkpoint, resume=resume,
+                           overwrite=overwrite, progress=progress, desc=desc)
+
+
+@torch.no_grad()
+def segmentation_scores(model: SparseSegmenter, views: list[tuple]) -> dict:
+    """mIoU, accuracy and per-class IoU (ids 1.., NaN where absent) of ``model``'s predictions on ``views``
+    (:func:`~priors3d.train.csc.probe_views`: (SparseTensor, (N,) voxel labels, ...)), counted over all
+    voxels at once; void (0) is never predicted and its voxels are not scored. The model is left in eval mode."""
+    model.eval()
+    device = next(model.parameters()).device
+    num_classes = model.config.num_classes
+    conf = np.zeros((num_classes, num_classes), np.int64)
+    for view, labels, *_ in views:
+        logits = model(view.to(device)).cpu()
+        logits[:, 0] = -torch.inf
+        conf += confusion_matrix(logits.argmax(1), labels, num_classes)
+    iou = semantic_iou(conf)[1:]
+    return {"miou": float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan"),
+            "accuracy": pixel_accuracy(conf), "iou": [float(v) for v in iou],
+            "test_voxels": int(conf.sum())}
+
+
+def _row_name(method: str, seed: int, points: int) -> str:
+    return f"{method} seed {seed}, {'all' if points == 0 else points} points"
+
+
+def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "csc"), seeds=(0,),
+                     random_seeds=(0,), points_per_scene=(20, 200), recipe: FinetuneRecipe | str = "compact",
+                     split: str = "val", train_scans: int | None = None, eval_frames: int = 8,
+                     label_seed: int = 0, progress: bool = True, limit_scans: int | None = None,
+                     device="cpu") -> dict:
+    """Fine-tune random initialisations and pre-trained backbones with few labels; score them on ``split``.
+
+    Rows, for each of ``points_per_scene`` (labelled points per train scan, 0: all): "random init seed k"
+    for ``random_seeds``, "<variant> seed k" for each variant and seed whose checkpoint
+    (:func:`~priors3d.train.csc.checkpoint_path`) ``models_dir`` holds. A row's seed also seeds its new
+    classifier layer and its frame order; the labelled points depend on ``label_seed`` alone, the same for
+    every row. Each row fine-tunes on the first ``train_scans`` scans of the train split (None: all) and is
+    scored on ``eval_frames`` frames of every ``split`` scan (``limit_scans``: the first N scans of each
+    split, for tests). Writes ``<out_dir>/finetune_metrics.json``
+    after each row (a rerun skips the rows it holds; another recipe there is refused) and
+    ``finetune_tables.md`` (:func:`finetune_tables`); returns the per-row dict.
+    """
+    for variant in variants:  # before minutes of loading
+        _check_variant(variant)
+    for p in points_per_scene:
+        check_int("points_per_scene", p, 0)
+    recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
+    models_dir, out = Path(models_dir), Path(out_dir)
+    metrics_path = out / "finetune_metrics.json"
+    setting = {"recipe": recipe.to_dict(), "split": split, "train_scans": train_scans, "eval_frames": eval_frames,
+               "label_seed": label_seed, "limit_scans": limit_scans}
+    saved = read_json(metrics_path, default={"setting": setting, "rows": {}})
+    if saved["setting"] != setting:
+        raise ValueError(f"{metrics_path} holds a read-out of another setting ({saved['setting']}); "
+                         f"write to another --out folder")
+    results = saved["rows"]
+    if train_scans is not None:
+        check_int("train_scans", train_scans, 1)
+    train_limit = min(v for v in (train_scans, limit_scans) if v is not None) if train_scans or limit_scans else None
+    train = load_split(data_dir, "train", limit=train_limit)
+    held_out = load_split(data_dir, split, limit=limit_scans)
+    voxel_size = frame_point_spacing(held_out[0])
+    views = probe_views(held_out, eval_frames, voxel_size, seed=2)
+    inits = [("random init", k, None) for k in random_seeds]
+    inits += [(variant, k, checkpoint_path(models_dir, variant, k)) for variant in variants for k in seeds
+              if checkpoint_path(models_dir, variant, k).exists()]
+    rows = [(points, method, k, path) for points in points_per_scene for method, k, path in inits]
+    for points, method, k, path in tqdm(rows, desc="fine-tune read-outs", disable=not progress):
+        name = _row_name(method, k, points)
+        if name in results:
+            continue
+        torch.manual_seed(k)  # the new classifier layer: the same for every initialisation of seed k
+        if path is None:
+            model = SparseSegmenter(SegmenterConfig(voxel_size=voxel_size)).to(device)
+        else:
+            model = SparseSegmenter.from_pretrained(load_csc(path, device))
+        dataset = LabelledFrameDataset(train, points, label_seed=label_seed, seed=k)
+        run = finetune_segmenter(model, dataset, recipe, seed=k, progress=progress, device=device,
+                                 desc=f"fine-tune {name}")
+        results[name] = {"method": method, "seed": k, "points": points, "labelled_points": dataset.labelled_points(),
+                         "train_seconds": round(run.seconds, 1), "final_loss": run.final.get("loss_ce"),
+                         **segmentation_scores(model, views)}
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(metrics_path, {"setting": setting, "rows": results})
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(metrics_path, {"setting": setting, "rows": results})
+    atomic_write_text(out / "finetune_tables.md", finetune_tables(results, split))
+    return results
+
+
+def finetune_tables(results: dict, split: str) -> str:
+    """Markdown: every row's mIoU and accuracy, then mIoU per method x label budget, mean (spread: max - min)
+    over seeds. ``results``: :func:`finetune_readout`'s rows (or several read-outs' merged)."""
+    lines = [f"### Fine-tuned with few labels, {split} scans (%)\n",
+             "| row | labelled points | mIoU | accuracy |", "|---|---:|---:|---:|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['labelled_points']} | {100 * r['miou']:.1f} | {100 * r['accuracy']:.1f} |")
+    budgets = sorted({r["points"] for r in results.values()}, key=lambda p: p or np.inf)
+    lines += ["", f"### mIoU by labelled points per scene, mean over seeds (spread: max - min), {split} scans\n",
+              "| method | " + " | ".join("all" if p == 0 else str(p) for p in budgets) + " |",
+              "|---|" + "---:|" * len(budgets)]
+    for method in dict.fromkeys(r["method"] for r in results.values()):
+        cells = [[r["miou"] for r in results.values() if r["method"] == method and r["points"] == p] for p in budgets]
+        lines.append(f"| {method} | " + " | ".join(f"{_summary(c)} [{len(c)}]" if c else "-" for c in cells) + " |")
+    lines.append("\n[n]: seeds. Per class, CLASSES 1..: "
+                 + ", ".join(c.name for c in CLASSES[1:]) + " (the rows' `iou` in finetune_metrics.json).")
+    return "\n".join(lines) + "\n"
