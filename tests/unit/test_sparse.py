@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from priors3d.nn import sparse
 from priors3d.nn.sparse import (CoordinateIndex, SparseBatchNorm, SparseConv3d, SparseConvTranspose3d, SparseReLU,
                                 SparseTensor, SubmanifoldConv3d, coordinate_keys, global_pool, kernel_offsets,
-                                voxelize)
+                                voxel_mode, voxelize)
 
 SHAPE = (10, 8, 6)  # even sizes: dense stride-2 convolutions drop an odd last layer
 
@@ -84,6 +84,21 @@ def test_voxelize_averages_the_points_of_each_voxel_and_maps_back():
         torch.testing.assert_close(tensor.feats[row], sums[tuple(coord)] / counts[tuple(coord)])
     expected = torch.cat([batch[:, None], torch.floor(points / 0.1).long()], dim=1)
     assert torch.equal(tensor.coords[inverse], expected)  # every point finds its own voxel
+
+
+def test_voxel_mode_is_each_voxels_most_frequent_id_ties_to_the_smaller():
+    g = torch.Generator().manual_seed(3)
+    inverse = torch.randint(0, 7, (300,), generator=g)
+    ids = torch.randint(0, 4, (300,), generator=g)
+    got = voxel_mode(inverse, ids.numpy(), 8)
+    for v in range(8):
+        counts = torch.bincount(ids[inverse == v], minlength=4)
+        expected = int(torch.nonzero(counts == counts.max())[0]) if counts.sum() else 0  # first of the largest
+        assert int(got[v]) == expected
+    assert voxel_mode(torch.tensor([0, 0, 1, 1]), [2, 1, 3, 3], 3).tolist() == [1, 3, 0]  # tie; an empty voxel
+    assert voxel_mode(torch.zeros(0, dtype=torch.int64), [], 2).tolist() == [0, 0]
+    with pytest.raises(ValueError, match="point_ids must be"):
+        voxel_mode(torch.tensor([0, 1]), [1], 2)
 
 
 @pytest.mark.parametrize("kernel", [1, 3, 5])

@@ -30,9 +30,9 @@ from ..data.labelled import LabelledFrameDataset
 from ..data.prepare import frame_point_spacing
 from ..eval.semantic import confusion_matrix, pixel_accuracy, semantic_iou
 from ..io import atomic_write_text, read_json, write_json
-from ..models.segmenter import STAGES, SegmenterConfig, SparseSegmenter
+from ..models.segmenter import STAGES, SparseSegmenter
 from ..validation import check_int, check_positive
-from .csc import _check_variant, _summary, checkpoint_path, load_csc, probe_views
+from .csc import _check_variant, _summary, checkpoint_path, load_csc, new_model, probe_views
 from .detector import Recipe, train_on_chunks
 from .loop import PolyDecay, TrainingResult
 
@@ -116,13 +116,13 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
     """Fine-tune random initialisations and pre-trained backbones with few labels; score them on ``split``.
 
     Rows, for each of ``points_per_scene`` (labelled points per train scan, 0: all): "random init seed k"
-    for ``random_seeds``, "<variant> seed k" for each variant and seed whose checkpoint
+    for ``random_seeds`` (the network :func:`~priors3d.train.csc.new_model` draws with seed k, as in ``eval csc``), "<variant> seed k" for each variant and seed whose checkpoint
     (:func:`~priors3d.train.csc.checkpoint_path`) ``models_dir`` holds. A row's seed also seeds its new
     classifier layer and its frame order; the labelled points depend on ``label_seed`` alone, the same for
     every row. Each row fine-tunes on the first ``train_scans`` scans of the train split (None: all) and is
     scored on ``eval_frames`` frames of every ``split`` scan (``limit_scans``: the first N scans of each
     split, for tests). Writes ``<out_dir>/finetune_metrics.json``
-    after each row (a rerun skips the rows it holds; another recipe there is refused) and
+    after each row (a rerun skips the rows it holds; a file of another setting is refused) and
     ``finetune_tables.md`` (:func:`finetune_tables`); returns the per-row dict.
     """
     for variant in variants:  # before minutes of loading
@@ -141,8 +141,8 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
     results = saved["rows"]
     if train_scans is not None:
         check_int("train_scans", train_scans, 1)
-    train_limit = min(v for v in (train_scans, limit_scans) if v is not None) if train_scans or limit_scans else None
-    train = load_split(data_dir, "train", limit=train_limit)
+    limits = [v for v in (train_scans, limit_scans) if v is not None]
+    train = load_split(data_dir, "train", limit=min(limits) if limits else None)
     held_out = load_split(data_dir, split, limit=limit_scans)
     voxel_size = frame_point_spacing(held_out[0])
     views = probe_views(held_out, eval_frames, voxel_size, seed=2)
@@ -154,11 +154,9 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
         name = _row_name(method, k, points)
         if name in results:
             continue
+        base = new_model("csc", voxel_size, k, device=device) if path is None else load_csc(path, device)
         torch.manual_seed(k)  # the new classifier layer: the same for every initialisation of seed k
-        if path is None:
-            model = SparseSegmenter(SegmenterConfig(voxel_size=voxel_size)).to(device)
-        else:
-            model = SparseSegmenter.from_pretrained(load_csc(path, device))
+        model = SparseSegmenter.from_pretrained(base)
         dataset = LabelledFrameDataset(train, points, label_seed=label_seed, seed=k)
         run = finetune_segmenter(model, dataset, recipe, seed=k, progress=progress, device=device,
                                  desc=f"fine-tune {name}")
@@ -167,6 +165,8 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
                          **segmentation_scores(model, views)}
         out.mkdir(parents=True, exist_ok=True)
         write_json(metrics_path, {"setting": setting, "rows": results})
+    order = [_row_name(method, k, points) for points, method, k, _ in rows]
+    results = {name: results[name] for name in order + sorted(set(results) - set(order))}  # the file sorts its keys
     out.mkdir(parents=True, exist_ok=True)
     write_json(metrics_path, {"setting": setting, "rows": results})
     atomic_write_text(out / "finetune_tables.md", finetune_tables(results, split))
