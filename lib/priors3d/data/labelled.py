@@ -8,7 +8,7 @@ every initialisation is fine-tuned on the same labels. ``points_per_scene = 0`` 
 
 The training items are single frames, as in pre-training: a frame's labelled points are those of its
 scan's list that lie in it, so a scan's list is spread over its frames. Each item is the frame moved by a
-random rigid transform (:func:`~priors3d.data.pairs.random_view_transform`) with a small colour jitter,
+random rigid transform with a small colour jitter (:func:`~priors3d.data.pairs.augmented_frame`),
 drawn with the seed ``(seed, epoch, index)``: resumable through :func:`~priors3d.train.loop.dataset_item`.
 """
 
@@ -20,9 +20,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..geometry.camera import transform_points
 from ..validation import check_int
-from .pairs import frame_colors, frame_labels, random_view_transform
+from .pairs import augmented_frame, frame_labels
 from .scan import Scan
 
 __all__ = ["LabelledFrame", "LabelledFrameDataset"]
@@ -105,9 +104,6 @@ class LabelledFrameDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, index])
         s, n = self.frames[index]
         scan = self.scans[s]
-        xyz = scan.frame_points(n).astype(np.float64)
-        shift = rng.normal(0.0, self.color_jitter, 3) if self.color_jitter else 0.0
-        rgb = np.clip(frame_colors(scan, n) / 255.0 + shift, 0.0, 1.0) - 0.5
+        points, colors, _ = augmented_frame(scan, n, rng, self.color_jitter)
         labelled = self._labelled[(s, n)]
-        return LabelledFrame(transform_points(xyz, random_view_transform(xyz, rng)).astype(np.float32),
-                             rgb.astype(np.float32), labelled, frame_labels(scan, n)[labelled], scan.name, n)
+        return LabelledFrame(points, colors, labelled, frame_labels(scan, n)[labelled], scan.name, n)

@@ -33,7 +33,7 @@ from .prepare import MIN_OVERLAP, FramePair, frame_point_spacing, scan_frame_pai
 from .scan import Scan
 
 __all__ = ["MATCH_RADIUS_SPACINGS", "MAX_TILT", "PairSample", "frame_colors", "frame_labels", "frame_instances",
-           "random_view_transform", "match_points", "FramePairDataset"]
+           "random_view_transform", "augmented_frame", "match_points", "FramePairDataset"]
 
 #: Matching radius in point spacings (the public code: 1.5 voxels).
 MATCH_RADIUS_SPACINGS = 1.5
@@ -136,6 +136,18 @@ def random_view_transform(points: np.ndarray, rng: np.random.Generator, max_tilt
     return transform
 
 
+def augmented_frame(scan: Scan, n: int, rng: np.random.Generator, color_jitter: float,
+                    augment: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame ``n``'s cloud as a training view: (P, 3) float32 points moved by :func:`random_view_transform`
+    (unmoved without ``augment``), (P, 3) float32 colours RGB / 255 - 0.5 shifted by a jitter of standard
+    deviation ``color_jitter`` (drawn after the transform), and the (P, 3) float64 world points."""
+    xyz = scan.frame_points(n).astype(np.float64)
+    transform = random_view_transform(xyz, rng) if augment else np.eye(4)
+    shift = rng.normal(0.0, color_jitter, 3) if color_jitter else 0.0
+    rgb = np.clip(frame_colors(scan, n) / 255.0 + shift, 0.0, 1.0) - 0.5
+    return transform_points(xyz, transform).astype(np.float32), rgb.astype(np.float32), xyz
+
+
 def match_points(points0: np.ndarray, points1: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
     """(K, 2) int64 matches: each point of ``points0`` (P0, 3) with at least one point of ``points1`` (P1, 3)
     within ``radius`` (inclusive, same frame and units), and one of those chosen uniformly at random;
@@ -198,12 +210,9 @@ class FramePairDataset(torch.utils.data.Dataset):
         scan = self.scans[s]
         points, colors, world = [], [], []
         for n in (pair.i, pair.j):
-            xyz = scan.frame_points(n).astype(np.float64)
-            transform = random_view_transform(xyz, rng) if self.augment else np.eye(4)
-            shift = rng.normal(0.0, self.color_jitter, 3) if self.color_jitter else 0.0
-            rgb = np.clip(frame_colors(scan, n) / 255.0 + shift, 0.0, 1.0) - 0.5
-            points.append(transform_points(xyz, transform).astype(np.float32))
-            colors.append(rgb.astype(np.float32))
+            moved, rgb, xyz = augmented_frame(scan, n, rng, self.color_jitter, self.augment)
+            points.append(moved)
+            colors.append(rgb)
             world.append(xyz.astype(np.float32))
         matches = match_points(world[0].astype(np.float64), world[1].astype(np.float64), self.match_radius, rng)
         return PairSample(tuple(points), tuple(colors), tuple(world), matches, scan.name, (pair.i, pair.j))
