@@ -11,8 +11,9 @@ SEEDS ?= 1
 LOOKALIKE_SEEDS ?= 2
 PARTITION_SEEDS ?= 2
 DENSE_SEEDS ?= 2
+FINETUNE_SEEDS ?= 3
 
-.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike reproduce-partitions reproduce-dense lab student bench bench-deps clean-results system-libs kernel
+.PHONY: setup check test unit notebooks nbval reproduce reproduce-lookalike reproduce-partitions reproduce-dense reproduce-finetune lab student bench bench-deps clean-results system-libs kernel
 
 setup: system-libs $(STAMP) kernel
 
@@ -79,6 +80,10 @@ reproduce-partitions: setup
 # CSC, the released partitions and PointContrast on frame clouds at 2 cm (docs/csc.md §10): four times the matches.
 reproduce-dense: setup
 	$(PY) -m priors3d reproduce --experiment dense-clouds --out $(RESULTS)/dense-clouds --seeds $(DENSE_SEEDS)
+
+# Fine-tuning with 20 and 200 labelled points per scan (docs/csc.md §11): random init, PointContrast and CSC.
+reproduce-finetune: setup
+	$(PY) -m priors3d reproduce --experiment finetune --out $(RESULTS)/finetune --seeds $(FINETUNE_SEEDS)
 
 # spconv, for the sparse-convolution benchmark only (pyproject's "bench" extra); without it the benchmark
 # times priors3d alone.

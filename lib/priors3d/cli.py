@@ -462,7 +462,7 @@ def _eval_finetune(args) -> int:
         results = finetune_readout(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),
                                    random_seeds=tuple(args.random_seeds), points_per_scene=tuple(args.points),
                                    recipe=recipe, split=args.split, train_scans=args.train_scans,
-                                   progress=not args.no_progress, device=_training_device(args.device))
+                                   overwrite=args.force, progress=not args.no_progress, device=_training_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -648,8 +648,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--experiment", default="main",
                      help="main (the main job; default), lookalike (bookshelves built as cabinets: geo against "
                           "geo+5views, docs/3d-sis.md §7), partitions (pre-training with 1, 2, 4 and 8 "
-                          "partitions x 256, 1024 and 2048 matches, Fig. 5.3, docs/csc.md §9) or dense-clouds "
-                          "(CSC, the released partitions and PointContrast on frame clouds at 2 cm, docs/csc.md §10)")
+                          "partitions x 256, 1024 and 2048 matches, Fig. 5.3, docs/csc.md §9), dense-clouds "
+                          "(CSC, the released partitions and PointContrast on frame clouds at 2 cm, docs/csc.md §10) "
+                          "or finetune (random init, PointContrast and CSC fine-tuned with 20 and 200 labelled "
+                          "points per scan, docs/csc.md §11)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")
@@ -768,6 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
     eft.add_argument("--steps", type=int, default=None, help="fine-tuning steps (default: the preset's, 300)")
     eft.add_argument("--train-scans", type=int, default=None, help="the first N train scans only (default: all)")
     eft.add_argument("--split", default="val", choices=("val", "test"))
+    eft.add_argument("--force", action="store_true", help="start afresh (default: keep the rows --out holds)")
     eft.add_argument("--no-progress", action="store_true")
     eft.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")
     eft.set_defaults(run=_eval_finetune)

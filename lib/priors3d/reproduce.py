@@ -177,10 +177,11 @@ def _data_step(out: Path, quick: bool, data_dir: Path | None = None, preset: str
 PARALLEL_TRAININGS = 2
 
 
-def _train_in_parallel(jobs: list, models: Path, what: str) -> None:
-    """Run ``python -m priors3d train ...`` jobs, ``PARALLEL_TRAININGS`` at a time, each a process with one torch
-    thread. ``jobs``: (name, arguments after ``train``, log file) in start order; a failed job raises with the
-    path of its log once the others have finished."""
+def _train_in_parallel(jobs: list, models: Path, what: str, command: str = "train") -> None:
+    """Run ``python -m priors3d <command> ...`` jobs (``train``; ``eval`` for the fine-tuning read-outs),
+    ``PARALLEL_TRAININGS`` at a time, each a process with one torch thread. ``jobs``: (name, arguments after
+    ``command``, log file) in start order; a failed job raises with the path of its log once the others have
+    finished."""
     import subprocess
     import sys
     from concurrent.futures import ThreadPoolExecutor
@@ -191,7 +192,7 @@ def _train_in_parallel(jobs: list, models: Path, what: str) -> None:
     def train(job) -> str | None:
         name, arguments, log = job
         with open(log, "w") as handle:
-            code = subprocess.run([sys.executable, "-m", "priors3d", "train", *arguments], env=env, stdout=handle,
+            code = subprocess.run([sys.executable, "-m", "priors3d", command, *arguments], env=env, stdout=handle,
                                   stderr=subprocess.STDOUT).returncode
         return None if code == 0 else f"{name} (exit {code}, see {log})"
 
@@ -469,8 +470,46 @@ def _dense_cloud_steps(out: Path, quick: bool, data_dir: Path | None = None, see
     return _pretraining_steps(out, quick, data_dir, seeds, "dense-clouds", DENSE_CLOUD_JOBS, None)
 
 
+#: ``reproduce --experiment finetune`` (docs/csc.md §11): labelled points per train scan, one read-out each,
+#: and the fine-tuning steps of every row.
+FINETUNE_POINTS = (20, 200)
+FINETUNE_STEPS = 1000
+
+
+def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
+    """``reproduce --experiment finetune`` (docs/csc.md §11): the main job's dataset, CSC and PointContrast
+    pre-trained with the main recipe for each seed (:func:`_pretraining_steps`, with their frozen read-outs),
+    then ``eval finetune`` of random init, PointContrast and CSC for every seed, one process per label budget
+    of :data:`FINETUNE_POINTS` (side by side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the
+    quick recipe), each into ``finetune-<points>/`` and resumed row by row."""
+    from .models.csc import CSCConfig
+
+    steps = _pretraining_steps(out, quick, data_dir, seeds, None,
+                               [("csc", CSCConfig.num_matches), ("pointcontrast", CSCConfig.num_matches)], None)
+    data_dir, models, recipe = steps[0].outputs[0].parent, out / "models", "quick" if quick else "compact"
+    seed_list = [str(k) for k in range(seeds)]
+    steps_argument = [] if quick else ["--steps", str(FINETUNE_STEPS)]
+    folders = {points: out / f"finetune-{points}" for points in FINETUNE_POINTS}
+
+    def run(resume: bool):
+        jobs = []
+        for points, folder in folders.items():
+            folder.mkdir(parents=True, exist_ok=True)
+            jobs.append((f"fine-tune {points} points", [
+                "finetune", "--preset", recipe, "--data-dir", str(data_dir), "--models", str(models), "--out",
+                str(folder), "--variant", "pointcontrast,csc", "--seeds", *seed_list, "--random-seeds", *seed_list,
+                "--points", str(points), *steps_argument, *([] if resume else ["--force"]), "--no-progress"],
+                folder / "finetune.log"))
+        _train_in_parallel(jobs, models, "fine-tuning", command="eval")
+
+    return steps + [Step("eval finetune", [{"recipe": recipe, "seeds": seeds, "steps": steps_argument,
+                                            "points": list(FINETUNE_POINTS)}],
+                         [f / name for f in folders.values() for name in ("finetune_metrics.json",
+                                                                          "finetune_tables.md")], run)]
+
+
 #: What ``reproduce --experiment NAME`` runs: the main job, or an experiment outside it.
-EXPERIMENTS = ("main", "lookalike", "partitions", "dense-clouds")
+EXPERIMENTS = ("main", "lookalike", "partitions", "dense-clouds", "finetune")
 
 
 def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1, experiment: str = "main"
@@ -481,6 +520,8 @@ def _steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1,
         return _partition_steps(out, quick, data_dir, seeds)
     if experiment == "dense-clouds":
         return _dense_cloud_steps(out, quick, data_dir, seeds)
+    if experiment == "finetune":
+        return _finetune_steps(out, quick, data_dir, seeds)
     notebooks = sorted((REPO_DIR / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     return ([_data_step(out, quick, data_dir)] + _model_steps(out, quick, data_dir, seeds)
             + [_notebook_step(nb, out, quick, data_dir) for nb in notebooks]
@@ -523,7 +564,8 @@ def reproduce(out: Path, quick: bool = False, force: bool = False, data_dir=None
     concurrent steps (the notebooks) run at once, each with ``cores // jobs`` torch threads (None: the
     machine's cores, at most :data:`PARALLEL_TRAININGS`; 1 runs every step after the other). ``experiment``:
     one of :data:`EXPERIMENTS`, "main" (the main job), "lookalike" (:func:`_lookalike_steps`), "partitions"
-    (:func:`_partition_steps`) or "dense-clouds" (:func:`_dense_cloud_steps`)."""
+    (:func:`_partition_steps`), "dense-clouds" (:func:`_dense_cloud_steps`) or "finetune"
+    (:func:`_finetune_steps`)."""
     from concurrent.futures import ThreadPoolExecutor
     from threading import Lock
 
@@ -629,11 +671,24 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
         "revealnet_tables": _read_text(out / "revealnet" / "revealnet_tables.md"),
         "csc": read_json(out / "csc" / "csc_metrics.json", default=None),
         "csc_tables": _read_text(out / "csc" / "csc_tables.md"),
+        "finetune_tables": _finetune_tables(out),
         "bench_sparse": read_json(out / "bench_sparse.json", default=None),
         "bench_sis_step": read_json(out / "bench_sis_step.json", default=None),
         "trainings": _training_seconds(out / "models"),
         "chunk_coverage": read_json(out / "chunk_coverage.json", default=None),
     }
+
+
+def _finetune_tables(out: Path) -> str | None:
+    """The fine-tuning read-outs of ``out/finetune-*/`` merged into one set of tables; None without any."""
+    from .train.finetune import finetune_tables
+
+    rows, split = {}, None
+    for path in sorted(out.glob("finetune-*/finetune_metrics.json"), key=lambda p: int(p.parent.name.split("-")[1])):
+        saved = read_json(path)
+        rows.update(saved["rows"])
+        split = saved["setting"]["split"]
+    return finetune_tables(rows, split) if rows else None
 
 
 def _training_seconds(models: Path) -> dict:
@@ -785,6 +840,9 @@ def render_report(metrics: dict) -> str:
     if metrics.get("csc_tables"):
         lines += ["", "## Pre-training: PointContrast and Contrastive Scene Contexts (`python -m priors3d train csc`, "
                       "`python -m priors3d eval csc`)", "", metrics["csc_tables"]]
+    if metrics.get("finetune_tables"):
+        lines += ["", "## Fine-tuning with few labelled points (`python -m priors3d eval finetune`)", "",
+                  metrics["finetune_tables"]]
     sp = metrics.get("bench_sparse")
     if sp:
         s, t = sp["settings"], sp["seconds"]

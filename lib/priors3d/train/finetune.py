@@ -111,8 +111,8 @@ def _row_name(method: str, seed: int, points: int) -> str:
 def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "csc"), seeds=(0,),
                      random_seeds=(0,), points_per_scene=(20, 200), recipe: FinetuneRecipe | str = "compact",
                      split: str = "val", train_scans: int | None = None, eval_frames: int = 8,
-                     label_seed: int = 0, progress: bool = True, limit_scans: int | None = None,
-                     device="cpu") -> dict:
+                     label_seed: int = 0, overwrite: bool = False, progress: bool = True,
+                     limit_scans: int | None = None, device="cpu") -> dict:
     """Fine-tune random initialisations and pre-trained backbones with few labels; score them on ``split``.
 
     Rows, for each of ``points_per_scene`` (labelled points per train scan, 0: all): "random init seed k"
@@ -122,7 +122,8 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
     every row. Each row fine-tunes on the first ``train_scans`` scans of the train split (None: all) and is
     scored on ``eval_frames`` frames of every ``split`` scan (``limit_scans``: the first N scans of each
     split, for tests). Writes ``<out_dir>/finetune_metrics.json``
-    after each row (a rerun skips the rows it holds; a file of another setting is refused) and
+    after each row (a rerun skips the rows it holds, unless ``overwrite``, which starts afresh; a file of another
+    setting is refused) and
     ``finetune_tables.md`` (:func:`finetune_tables`); returns the per-row dict.
     """
     for variant in variants:  # before minutes of loading
@@ -134,7 +135,8 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
     metrics_path = out / "finetune_metrics.json"
     setting = {"recipe": recipe.to_dict(), "split": split, "train_scans": train_scans, "eval_frames": eval_frames,
                "label_seed": label_seed, "limit_scans": limit_scans}
-    saved = read_json(metrics_path, default={"setting": setting, "rows": {}})
+    saved = {"setting": setting, "rows": {}} if overwrite else read_json(metrics_path, default={"setting": setting,
+                                                                                                  "rows": {}})
     if saved["setting"] != setting:
         raise ValueError(f"{metrics_path} holds a read-out of another setting ({saved['setting']}); "
                          f"write to another --out folder")
