@@ -108,6 +108,15 @@ def _row_name(method: str, seed: int, points: int) -> str:
     return f"{method} seed {seed}, {'all' if points == 0 else points} points"
 
 
+def _in_order(results: dict) -> dict:
+    """Rows by label budget (all points last), random init first, then by method and seed."""
+    def key(item):
+        r = item[1]
+        return r["points"] or np.inf, r["method"] != "random init", r["method"], r["seed"]
+
+    return dict(sorted(results.items(), key=key))
+
+
 def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "csc"), seeds=(0,),
                      random_seeds=(0,), points_per_scene=(20, 200), recipe: FinetuneRecipe | str = "compact",
                      split: str = "val", train_scans: int | None = None, eval_frames: int = 8,
@@ -167,17 +176,17 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
                          **segmentation_scores(model, views)}
         out.mkdir(parents=True, exist_ok=True)
         write_json(metrics_path, {"setting": setting, "rows": results})
-    order = [_row_name(method, k, points) for points, method, k, _ in rows]
-    results = {name: results[name] for name in order + sorted(set(results) - set(order))}  # the file sorts its keys
     out.mkdir(parents=True, exist_ok=True)
     write_json(metrics_path, {"setting": setting, "rows": results})
     atomic_write_text(out / "finetune_tables.md", finetune_tables(results, split))
-    return results
+    return _in_order(results)
 
 
 def finetune_tables(results: dict, split: str) -> str:
     """Markdown: every row's mIoU and accuracy, then mIoU per method x label budget, mean (spread: max - min)
-    over seeds. ``results``: :func:`finetune_readout`'s rows (or several read-outs' merged)."""
+    over seeds; rows by budget (all points last), random init first, then by method and seed. ``results``:
+    :func:`finetune_readout`'s rows (or several read-outs' merged, in any order)."""
+    results = _in_order(results)
     lines = [f"### Fine-tuned with few labels, {split} scans (%)\n",
              "| row | labelled points | mIoU | accuracy |", "|---|---:|---:|---:|"]
     for name, r in results.items():
