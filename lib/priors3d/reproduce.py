@@ -681,13 +681,9 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
 
 def _finetune_tables(out: Path) -> str | None:
     """The fine-tuning read-outs of ``out/finetune-*/`` merged into one set of tables; None without any."""
-    from .train.finetune import finetune_tables
+    from .train.finetune import finetune_tables, load_finetune_readouts
 
-    rows, split = {}, None
-    for path in sorted(out.glob("finetune-*/finetune_metrics.json"), key=lambda p: int(p.parent.name.split("-")[1])):
-        saved = read_json(path)
-        rows.update(saved["rows"])
-        split = saved["setting"]["split"]
+    rows, split = load_finetune_readouts(out)
     return finetune_tables(rows, split) if rows else None
 
 

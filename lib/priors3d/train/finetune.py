@@ -37,7 +37,7 @@ from .detector import Recipe, train_on_chunks
 from .loop import PolyDecay, TrainingResult
 
 __all__ = ["CHECKPOINT_KIND", "FinetuneRecipe", "RECIPES", "finetune_segmenter", "segmentation_scores",
-           "finetune_readout", "finetune_tables"]
+           "finetune_readout", "finetune_tables", "load_finetune_readouts"]
 
 #: The kind recorded in fine-tuning checkpoints.
 CHECKPOINT_KIND = "finetune"
@@ -201,3 +201,17 @@ def finetune_tables(results: dict, split: str) -> str:
     lines.append("\n[n]: seeds. Per class, CLASSES 1..: "
                  + ", ".join(c.name for c in CLASSES[1:]) + " (the rows' `iou` in finetune_metrics.json).")
     return "\n".join(lines) + "\n"
+
+
+def load_finetune_readouts(folder) -> tuple[dict, str | None]:
+    """The rows of every fine-tuning read-out in ``folder``: its own ``finetune_metrics.json`` and those of
+    its ``finetune-<points>/`` folders (``reproduce --experiment finetune`` writes one per label budget),
+    merged, and their split; ({}, None) when there is none."""
+    folder = Path(folder)
+    rows, split = {}, None
+    for path in [folder / "finetune_metrics.json", *sorted(folder.glob("finetune-*/finetune_metrics.json"))]:
+        saved = read_json(path)
+        if saved is not None:
+            rows.update(saved["rows"])
+            split = saved["setting"]["split"]
+    return _in_order(rows), split
