@@ -125,14 +125,14 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
     """Fine-tune random initialisations and pre-trained backbones with few labels; score them on ``split``.
 
     Rows, for each of ``points_per_scene`` (labelled points per train scan, 0: all): "random init seed k"
-    for ``random_seeds`` (the network :func:`~priors3d.train.csc.new_model` draws with seed k, as in ``eval csc``), "<variant> seed k" for each variant and seed whose checkpoint
+    for ``random_seeds`` (the network :func:`~priors3d.train.csc.new_model` draws with seed k, as in
+    ``eval csc``), "<variant> seed k" for each variant and seed whose checkpoint
     (:func:`~priors3d.train.csc.checkpoint_path`) ``models_dir`` holds. A row's seed also seeds its new
     classifier layer and its frame order; the labelled points depend on ``label_seed`` alone, the same for
     every row. Each row fine-tunes on the first ``train_scans`` scans of the train split (None: all) and is
     scored on ``eval_frames`` frames of every ``split`` scan (``limit_scans``: the first N scans of each
-    split, for tests). Writes ``<out_dir>/finetune_metrics.json``
-    after each row (a rerun skips the rows it holds, unless ``overwrite``, which starts afresh; a file of another
-    setting is refused) and
+    split, for tests). Writes ``<out_dir>/finetune_metrics.json`` after each row (a rerun skips the rows it
+    holds, unless ``overwrite``, which starts afresh; a file of another setting is refused) and
     ``finetune_tables.md`` (:func:`finetune_tables`); returns the per-row dict.
     """
     for variant in variants:  # before minutes of loading
