@@ -479,33 +479,38 @@ FINETUNE_STEPS = 1000
 def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
     """``reproduce --experiment finetune`` (docs/csc.md §11): the main job's dataset, CSC and PointContrast
     pre-trained with the main recipe for each seed (:func:`_pretraining_steps`, with their frozen read-outs),
-    then ``eval finetune`` of random init, PointContrast and CSC for every seed, one process per label budget
-    of :data:`FINETUNE_POINTS` (side by side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the
-    quick recipe), each into ``finetune-<points>/`` and resumed row by row."""
+    then, one step per seed ("eval finetune", "eval finetune seed k"), ``eval finetune`` of random init,
+    PointContrast and CSC of that seed, one process per label budget of :data:`FINETUNE_POINTS` (side by
+    side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the quick recipe), each into
+    ``finetune-<points>-seed<k>/`` and resumed row by row. A rerun with more seeds runs only the new seeds'
+    steps, as it pre-trains only the new seeds."""
     from .models.csc import CSCConfig
 
     steps = _pretraining_steps(out, quick, data_dir, seeds, None,
                                [("csc", CSCConfig.num_matches), ("pointcontrast", CSCConfig.num_matches)], None)
     data_dir, models, recipe = steps[0].outputs[0].parent, out / "models", "quick" if quick else "compact"
-    seed_list = [str(k) for k in range(seeds)]
     steps_argument = [] if quick else ["--steps", str(FINETUNE_STEPS)]
-    folders = {points: out / f"finetune-{points}" for points in FINETUNE_POINTS}
 
-    def run(resume: bool):
-        jobs = []
-        for points, folder in folders.items():
-            folder.mkdir(parents=True, exist_ok=True)
-            jobs.append((f"fine-tune {points} points", [
-                "finetune", "--preset", recipe, "--data-dir", str(data_dir), "--models", str(models), "--out",
-                str(folder), "--variant", "pointcontrast,csc", "--seeds", *seed_list, "--random-seeds", *seed_list,
-                "--points", str(points), *steps_argument, *([] if resume else ["--force"]), "--no-progress"],
-                folder / "finetune.log"))
-        _train_in_parallel(jobs, models, "fine-tuning", command="eval")
+    def finetune_step(seed: int) -> Step:
+        folders = {points: out / f"finetune-{points}-seed{seed}" for points in FINETUNE_POINTS}
 
-    return steps + [Step("eval finetune", [{"recipe": recipe, "seeds": seeds, "steps": steps_argument,
-                                            "points": list(FINETUNE_POINTS)}],
-                         [f / name for f in folders.values() for name in ("finetune_metrics.json",
-                                                                          "finetune_tables.md")], run)]
+        def run(resume: bool):
+            jobs = []
+            for points, folder in folders.items():
+                folder.mkdir(parents=True, exist_ok=True)
+                jobs.append((f"fine-tune {points} points, seed {seed}", [
+                    "finetune", "--preset", recipe, "--data-dir", str(data_dir), "--models", str(models), "--out",
+                    str(folder), "--variant", "pointcontrast,csc", "--seeds", str(seed), "--random-seeds", str(seed),
+                    "--points", str(points), *steps_argument, *([] if resume else ["--force"]), "--no-progress"],
+                    folder / "finetune.log"))
+            _train_in_parallel(jobs, models, "fine-tuning", command="eval")
+
+        return Step("eval finetune" + (f" seed {seed}" if seed else ""),
+                    [{"recipe": recipe, "seed": seed, "steps": steps_argument, "points": list(FINETUNE_POINTS)}],
+                    [f / name for f in folders.values() for name in ("finetune_metrics.json", "finetune_tables.md")],
+                    run)
+
+    return steps + [finetune_step(k) for k in range(seeds)]
 
 
 #: What ``reproduce --experiment NAME`` runs: the main job, or an experiment outside it.
@@ -680,7 +685,8 @@ def _collect_metrics(out: Path, state: dict, quick: bool, steps: list | None = N
 
 
 def _finetune_tables(out: Path) -> str | None:
-    """The fine-tuning read-outs of ``out/finetune-*/`` merged into one set of tables; None without any."""
+    """The fine-tuning read-outs of ``out/finetune-*/`` (one per label budget and seed) merged into one set of
+    tables; None without any."""
     from .train.finetune import finetune_tables, load_finetune_readouts
 
     rows, split = load_finetune_readouts(out)

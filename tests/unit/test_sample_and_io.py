@@ -424,23 +424,31 @@ def test_the_dense_clouds_experiment_pre_trains_csc_and_pointcontrast_on_its_own
     assert evaluated["seeds"] == (0, 1)
 
 
-def test_the_finetune_experiment_pre_trains_then_fine_tunes_one_process_per_label_budget(tmp_path, monkeypatch):
+def test_the_finetune_experiment_pre_trains_then_fine_tunes_each_seed_one_process_per_label_budget(tmp_path,
+                                                                                                   monkeypatch):
     monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "main-data"))  # the main job's dataset
     steps = rep._steps(tmp_path, False, seeds=2, experiment="finetune")
-    assert [s.name for s in steps] == ["make-data compact", "train csc", "train csc seed 1", "eval csc", "eval finetune"]
+    assert [s.name for s in steps] == ["make-data compact", "train csc", "train csc seed 1", "eval csc",
+                                       "eval finetune", "eval finetune seed 1"]
     assert {p.name for p in steps[2].outputs} == {"csc_csc_seed1.pt", "csc_pointcontrast_seed1.pt"}
-    assert {p.parent.name for p in steps[-1].outputs} == {f"finetune-{k}" for k in rep.FINETUNE_POINTS}
+    assert {p.parent.name for p in steps[-1].outputs} == {f"finetune-{k}-seed1" for k in rep.FINETUNE_POINTS}
+    # a third seed adds its own steps and leaves the fingerprints of the first two seeds' steps as they were
+    more = {s.name: s for s in rep._steps(tmp_path, False, seeds=3, experiment="finetune")}
+    assert "eval finetune seed 2" in more
+    assert all(more[s.name].inputs == s.inputs for s in steps if s.name != "eval csc")
 
     started = []
     monkeypatch.setattr(rep, "_train_in_parallel", lambda jobs, models, what, command: started.append((command, jobs)))
     steps[-1].run(resume=False)
     (command, jobs), = started
-    assert command == "eval" and [name for name, _, _ in jobs] == [f"fine-tune {k} points" for k in rep.FINETUNE_POINTS]
+    assert command == "eval"
+    assert [name for name, _, _ in jobs] == [f"fine-tune {k} points, seed 1" for k in rep.FINETUNE_POINTS]
     arguments = jobs[0][1]
     assert arguments[0] == "finetune" and "--force" in arguments
-    assert arguments[arguments.index("--seeds") + 1:arguments.index("--random-seeds")] == ["0", "1"]
+    seeds = arguments.index("--seeds")
+    assert arguments[seeds + 1:seeds + 4] == ["1", "--random-seeds", "1"]
     assert arguments[arguments.index("--points") + 1] == "20" and arguments[arguments.index("--steps") + 1] == "1000"
-    assert str(tmp_path / "main-data") in arguments and jobs[0][2] == tmp_path / "finetune-20" / "finetune.log"
+    assert str(tmp_path / "main-data") in arguments and jobs[0][2] == tmp_path / "finetune-20-seed1" / "finetune.log"
     started.clear()
     steps[-1].run(resume=True)
     assert "--force" not in started[0][1][0][1]
@@ -451,7 +459,7 @@ def test_the_report_merges_the_fine_tuning_read_outs_of_every_budget(tmp_path):
 
     row = {"method": "random init", "seed": 0, "labelled_points": 40, "miou": 0.25, "accuracy": 0.5}
     for points in (200, 20):
-        write_json(tmp_path / f"finetune-{points}" / "finetune_metrics.json",
+        write_json(tmp_path / f"finetune-{points}-seed0" / "finetune_metrics.json",
                    {"setting": {"split": "val"}, "rows": {f"random init seed 0, {points} points": {**row, "points": points}}})
     tables = rep._finetune_tables(tmp_path)
     assert tables.index("random init seed 0, 20 points") < tables.index("random init seed 0, 200 points")

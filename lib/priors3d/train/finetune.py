@@ -205,7 +205,7 @@ def finetune_tables(results: dict, split: str) -> str:
 
 def load_finetune_readouts(folder) -> tuple[dict, str | None]:
     """The rows of every fine-tuning read-out in ``folder``: its own ``finetune_metrics.json`` and those of
-    its ``finetune-<points>/`` folders (``reproduce --experiment finetune`` writes one per label budget),
+    its ``finetune-*/`` folders (``reproduce --experiment finetune`` writes one per label budget and seed),
     merged, and their split; ({}, None) when there is none."""
     folder = Path(folder)
     rows, split = {}, None
