@@ -59,7 +59,10 @@ def test_bench_memory_times_both_modes_in_child_processes_with_the_same_losses(t
     assert "ratio kept / default" in capsys.readouterr().out
     default, kept = result["runs"]["default"][0], result["runs"]["kept"][0]
     assert kept["kept"] and not default["kept"] and result["same_losses"]
-    assert kept["faults_per_step"] < default["faults_per_step"]
+    # both modes counted their timed steps' faults; which mode faults less over two steps of the sample's
+    # small chunks is noise (kept 7.7k-11.3k against default 10.0k-11.1k a step in three runs), so the
+    # mechanism is asserted on large buffers above, not here
+    assert kept["faults_per_step"] > 0 and default["faults_per_step"] > 0
     assert result["kept_over_default"] == kept["step_s"] / default["step_s"]
     assert main(["bench", "memory", "--data-dir", str(SAMPLE), "--variant", "geo"]) == 2
     assert "variant='geo'; expected a colour variant" in capsys.readouterr().err
