@@ -189,7 +189,7 @@ def _train_in_parallel(jobs: list, models: Path, what: str, command: str = "trai
     models.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
-    def train(job) -> str | None:
+    def run_job(job) -> str | None:
         name, arguments, log = job
         with open(log, "w") as handle:
             code = subprocess.run([sys.executable, "-m", "priors3d", command, *arguments], env=env, stdout=handle,
@@ -197,7 +197,7 @@ def _train_in_parallel(jobs: list, models: Path, what: str, command: str = "trai
         return None if code == 0 else f"{name} (exit {code}, see {log})"
 
     with ThreadPoolExecutor(max_workers=PARALLEL_TRAININGS) as pool:
-        failed = [f for f in pool.map(train, jobs) if f]
+        failed = [f for f in pool.map(run_job, jobs) if f]
     if failed:
         raise RuntimeError(f"{what} training failed: {'; '.join(failed)}")
 
