@@ -461,7 +461,7 @@ def _eval_finetune(args) -> int:
             recipe = dataclasses.replace(recipe, steps=(args.steps,))
         results = finetune_readout(_data_dir(args), args.models, args.out, variants, seeds=tuple(args.seeds),
                                    random_seeds=tuple(args.random_seeds), points_per_scene=tuple(args.points),
-                                   recipe=recipe, split=args.split, train_scans=args.train_scans,
+                                   recipe=recipe, split=args.split, train_scans=args.train_scans, task=args.task,
                                    overwrite=args.force, progress=not args.no_progress, device=_training_device(args.device))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -651,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "partitions x 256, 1024 and 2048 matches, Fig. 5.3, docs/csc.md §9), dense-clouds "
                           "(CSC, the released partitions and PointContrast on frame clouds at 2 cm, docs/csc.md §10) "
                           "or finetune (random init, PointContrast and CSC fine-tuned with 20 and 200 labelled "
-                          "points per scan, docs/csc.md §11)")
+                          "points per scan, and for instances on 12 fully labelled scans, docs/csc.md §11)")
     rep.set_defaults(run=_reproduce)
 
     stu = sub.add_parser("student", help="student copies of the notebooks")
@@ -755,7 +755,8 @@ def build_parser() -> argparse.ArgumentParser:
     ecsc.set_defaults(run=_eval_csc)
 
     eft = eval_sub.add_parser("finetune", help="fine-tune pre-trained backbones and random init for semantic "
-                                               "segmentation with few labelled points per scene (Section 5.4)")
+                                               "or instance segmentation with few labelled points per scene "
+                                               "(Section 5.4)")
     eft.add_argument("--preset", default="compact", help="dataset folder and recipe: compact or quick")
     eft.add_argument("--data-dir", default=None, help="dataset folder (default as for train csc)")
     eft.add_argument("--models", default="results/models", help="folder with csc_<variant>.pt")
@@ -770,6 +771,8 @@ def build_parser() -> argparse.ArgumentParser:
     eft.add_argument("--steps", type=int, default=None, help="fine-tuning steps (default: the preset's, 300)")
     eft.add_argument("--train-scans", type=int, default=None, help="the first N train scans only (default: all)")
     eft.add_argument("--split", default="val", choices=("val", "test"))
+    eft.add_argument("--task", default="semantic", choices=("semantic", "instance"),
+                     help="semantic: mIoU; instance: an offset head too, scored by mask mAP (and mIoU)")
     eft.add_argument("--force", action="store_true", help="start afresh (default: keep the rows --out holds)")
     eft.add_argument("--no-progress", action="store_true")
     eft.add_argument("--device", choices=DEVICES, default="auto", help="auto: CUDA when present, else the CPU")

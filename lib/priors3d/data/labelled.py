@@ -10,6 +10,12 @@ The training items are single frames, as in pre-training: a frame's labelled poi
 scan's list that lie in it, so a scan's list is spread over its frames. Each item is the frame moved by a
 random rigid transform with a small colour jitter (:func:`~priors3d.data.pairs.augmented_frame`),
 drawn with the seed ``(seed, epoch, index)``: resumable through :func:`~priors3d.train.loop.dataset_item`.
+
+For instance segmentation (``instances=True``) a labelled point also carries its instance id and the centre
+its offset should point to, as the public fine-tuning's voting-centre loss wants. The centre of an instance
+is the mean of *its labelled points* over the whole scan (world coordinates, then moved with the frame): an
+annotator of 200 points has not outlined the rest of the object, so the full instance is not known. (The
+public code computes the centre after setting every unlabelled point's instance id to 0.)
 """
 
 from __future__ import annotations
@@ -21,7 +27,8 @@ import numpy as np
 import torch
 
 from ..validation import check_int
-from .pairs import augmented_frame, frame_labels
+from ..geometry.camera import transform_points
+from .pairs import augmented_frame, frame_instances, frame_labels
 from .scan import Scan
 
 __all__ = ["LabelledFrame", "LabelledFrameDataset"]
@@ -37,6 +44,8 @@ class LabelledFrame:
         labelled: (L,) int64 indices of the points that carry a label.
         labels: (L,) int64 their semantic ids (0, void, counts as no label).
         scan: the scan's name; frame: the frame index.
+        instances: (L,) int64 their instance ids (0: wall, floor or none), or None without instance targets.
+        centres: (L, 3) float32 their instance's centre in the moved frame (metres; 0 where the id is 0), or None.
     """
 
     points: np.ndarray
@@ -45,6 +54,8 @@ class LabelledFrame:
     labels: np.ndarray
     scan: str
     frame: int
+    instances: np.ndarray | None = None
+    centres: np.ndarray | None = None
 
     def to(self, device) -> "LabelledFrame":
         """The item itself: the model moves what it builds from the arrays to its device."""
@@ -60,10 +71,11 @@ class LabelledFrameDataset(torch.utils.data.Dataset):
         label_seed: seeds the draw of each scan's list (with the scan's position): fixed across fine-tunings.
         color_jitter: standard deviation of the per-frame colour shift added to RGB / 255.
         seed: seeds the augmentation of item ``(epoch, index)``.
+        instances: give each labelled point its instance id and centre (module docstring).
     """
 
     def __init__(self, scans: Sequence[Scan], points_per_scene: int, label_seed: int = 0,
-                 color_jitter: float = 0.05, seed: int = 0):
+                 color_jitter: float = 0.05, seed: int = 0, instances: bool = False):
         if len(scans) == 0:
             raise ValueError("scans is empty; expected at least one Scan")
         self.points_per_scene = check_int("points_per_scene", points_per_scene, 0)
@@ -72,6 +84,8 @@ class LabelledFrameDataset(torch.utils.data.Dataset):
         self.scans, self.color_jitter, self.seed, self.epoch = list(scans), float(color_jitter), int(seed), 0
         self.frames: list[tuple[int, int]] = []
         self._labelled: dict[tuple[int, int], np.ndarray] = {}
+        self._instances: dict[tuple[int, int], np.ndarray] | None = {} if instances else None
+        self._centres: list[np.ndarray] = []
         for s, scan in enumerate(self.scans):
             if scan.point_offsets is None:
                 raise ValueError(f"scan {scan.name!r} carries no per-frame point clouds; fine-tuning needs them")
@@ -87,6 +101,27 @@ class LabelledFrameDataset(torch.utils.data.Dataset):
                 start, stop = int(scan.point_offsets[n]), int(scan.point_offsets[n + 1])
                 self.frames.append((s, int(n)))
                 self._labelled[(s, int(n))] = chosen[(chosen >= start) & (chosen < stop)] - start
+            if instances:
+                self._centres.append(self._instance_centres(s, with_cloud))
+
+    def _instance_centres(self, s: int, frames) -> np.ndarray:
+        """(I + 1, 3) float64 world centre of each instance id of scan ``s`` (row 0 and ids without a labelled
+        point: 0): the mean of its labelled points; fills the labelled points' ids of ``frames``."""
+        scan = self.scans[s]
+        ids, xyz = [], []
+        for n in frames:
+            labelled = self._labelled[(s, int(n))]
+            self._instances[(s, int(n))] = frame_instances(scan, int(n))[labelled]
+            ids.append(self._instances[(s, int(n))])
+            xyz.append(scan.frame_points(int(n))[labelled].astype(np.float64))
+        ids, xyz = np.concatenate(ids), np.concatenate(xyz)
+        count = int(ids.max()) + 1 if len(ids) else 1
+        sums, sizes = np.zeros((count, 3)), np.zeros(count)
+        np.add.at(sums, ids, xyz)
+        np.add.at(sizes, ids, 1.0)
+        centres = np.divide(sums, sizes[:, None], out=np.zeros_like(sums), where=sizes[:, None] > 0)
+        centres[0] = 0.0
+        return centres
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -104,6 +139,11 @@ class LabelledFrameDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, index])
         s, n = self.frames[index]
         scan = self.scans[s]
-        points, colors, _ = augmented_frame(scan, n, rng, self.color_jitter)
+        points, colors, _, transform = augmented_frame(scan, n, rng, self.color_jitter)
         labelled = self._labelled[(s, n)]
-        return LabelledFrame(points, colors, labelled, frame_labels(scan, n)[labelled], scan.name, n)
+        item = LabelledFrame(points, colors, labelled, frame_labels(scan, n)[labelled], scan.name, n)
+        if self._instances is not None:
+            item.instances = self._instances[(s, n)]
+            centres = transform_points(self._centres[s][item.instances], transform).astype(np.float32)
+            item.centres = np.where(item.instances[:, None] > 0, centres, np.float32(0.0))
+        return item

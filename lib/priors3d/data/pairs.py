@@ -137,15 +137,16 @@ def random_view_transform(points: np.ndarray, rng: np.random.Generator, max_tilt
 
 
 def augmented_frame(scan: Scan, n: int, rng: np.random.Generator, color_jitter: float,
-                    augment: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    augment: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Frame ``n``'s cloud as a training view: (P, 3) float32 points moved by :func:`random_view_transform`
     (unmoved without ``augment``), (P, 3) float32 colours RGB / 255 - 0.5 shifted by a jitter of standard
-    deviation ``color_jitter`` (drawn after the transform), and the (P, 3) float64 world points."""
+    deviation ``color_jitter`` (drawn after the transform), the (P, 3) float64 world points and the (4, 4)
+    transform (world to view)."""
     xyz = scan.frame_points(n).astype(np.float64)
     transform = random_view_transform(xyz, rng) if augment else np.eye(4)
     shift = rng.normal(0.0, color_jitter, 3) if color_jitter else 0.0
     rgb = np.clip(frame_colors(scan, n) / 255.0 + shift, 0.0, 1.0) - 0.5
-    return transform_points(xyz, transform).astype(np.float32), rgb.astype(np.float32), xyz
+    return transform_points(xyz, transform).astype(np.float32), rgb.astype(np.float32), xyz, transform
 
 
 def match_points(points0: np.ndarray, points1: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
@@ -210,7 +211,7 @@ class FramePairDataset(torch.utils.data.Dataset):
         scan = self.scans[s]
         points, colors, world = [], [], []
         for n in (pair.i, pair.j):
-            moved, rgb, xyz = augmented_frame(scan, n, rng, self.color_jitter, self.augment)
+            moved, rgb, xyz, _ = augmented_frame(scan, n, rng, self.color_jitter, self.augment)
             points.append(moved)
             colors.append(rgb)
             world.append(xyz.astype(np.float32))

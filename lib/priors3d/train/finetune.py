@@ -12,6 +12,12 @@ running statistics; void is never predicted and not scored.
 
 :func:`finetune_readout` runs every (initialisation, label budget) row and writes each row's scores as soon
 as it is done: an interrupted read-out resumes at the first row it has not written.
+
+``task="instance"`` fine-tunes for instance segmentation instead, the task where the dissertation measures
+CSC's largest gain over PointContrast (Table 5.5, 200 points: 48.9 against 44.5 mAP@0.5): the segmenter
+gains the offset head and the voting-centre losses (:mod:`priors3d.models.segmenter`), and each network is
+scored by the mask AP of :func:`~priors3d.models.segmenter.cluster_instances`' instances on the same frames
+(:func:`instance_scores`), beside its mIoU.
 """
 
 from __future__ import annotations
@@ -28,19 +34,25 @@ from ..classes import CLASSES
 from ..data.datasets import load_split
 from ..data.labelled import LabelledFrameDataset
 from ..data.prepare import frame_point_spacing
+from ..eval.instances import Instances, evaluate_instances
 from ..eval.semantic import confusion_matrix, pixel_accuracy, semantic_iou
 from ..io import atomic_write_text, read_json, write_json
-from ..models.segmenter import STAGES, SparseSegmenter
+from ..models.segmenter import STAGES, THING_IDS, SparseSegmenter, cluster_instances
 from ..validation import check_int, check_positive
 from .csc import _check_variant, _summary, checkpoint_path, load_csc, new_model, probe_views
 from .detector import Recipe, train_on_chunks
 from .loop import PolyDecay, TrainingResult
 
-__all__ = ["CHECKPOINT_KIND", "FinetuneRecipe", "RECIPES", "finetune_segmenter", "segmentation_scores",
-           "finetune_readout", "finetune_tables", "load_finetune_readouts"]
+__all__ = ["CHECKPOINT_KIND", "FinetuneRecipe", "RECIPES", "TASKS", "INSTANCE_MIN_REGION", "finetune_segmenter",
+           "segmentation_scores", "instance_scores", "finetune_readout", "finetune_tables", "load_finetune_readouts"]
 
 #: The kind recorded in fine-tuning checkpoints.
 CHECKPOINT_KIND = "finetune"
+#: What a read-out fine-tunes for: semantic segmentation, or instance segmentation (semantics and offsets).
+TASKS = ("semantic", "instance")
+#: Instances and predictions of fewer voxels are not scored: the public code's internal evaluator's region
+#: size for its voxel-level validation (ScanNet's benchmark uses 100 mesh vertices).
+INSTANCE_MIN_REGION = 10
 
 
 @dataclass(frozen=True)
@@ -104,15 +116,52 @@ def segmentation_scores(model: SparseSegmenter, views: list[tuple]) -> dict:
             "test_voxels": int(conf.sum())}
 
 
-def _row_name(method: str, seed: int, points: int) -> str:
-    return f"{method} seed {seed}, {'all' if points == 0 else points} points"
+@torch.no_grad()
+def instance_scores(model: SparseSegmenter, views: list[tuple]) -> dict:
+    """Mask AP at IoU 0.25 and 0.5 of ``model``'s instances (:func:`~priors3d.models.segmenter.cluster_instances`)
+    on ``views`` (:func:`~priors3d.train.csc.probe_views`), voxels as elements, with the ScanNet benchmark's
+    matching (:func:`~priors3d.eval.instances.evaluate_instances`; regions under :data:`INSTANCE_MIN_REGION`
+    voxels skipped). A view's ground-truth instances are its voxel instance ids, each of the most frequent
+    class of its voxels; voxels of no thing class are void. Returns ``{"map25", "map50", "ap50": per class of
+    THING_IDS (NaN without ground truth), "instances": ground-truth count, "predictions": count}``. The model
+    is left in eval mode."""
+    if model.offset_head is None:
+        raise ValueError("instance scores need the offset head; build the segmenter with offsets=True")
+    model.eval()
+    device = next(model.parameters()).device
+    preds, gts, voids = [], [], []
+    for view, labels, instance in views:
+        logits, offsets = model.outputs(view.to(device))
+        groups, classes, scores = cluster_instances(view.coords[:, 1:], logits, offsets, model.config.voxel_size)
+        masks = np.zeros((len(groups), len(labels)), bool)
+        for k, rows in enumerate(groups):
+            masks[k, rows] = True
+        preds.append(Instances(classes, masks, scores=scores))
+        ids = [int(i) for i in torch.unique(instance) if i > 0]
+        gt_masks = np.stack([(instance == i).numpy() for i in ids]) if ids else np.zeros((0, len(labels)), bool)
+        gt_classes = [int(torch.mode(labels[instance == i]).values) for i in ids]
+        gts.append(Instances(np.array(gt_classes, np.int64), gt_masks))
+        voids.append(~np.isin(labels.numpy(), THING_IDS))
+    table = evaluate_instances(preds, gts, THING_IDS, kind="mask", void=voids, min_region_size=INSTANCE_MIN_REGION)
+    return {"map25": float(table.mean[0]), "map50": float(table.mean[1]), "ap50": [float(v) for v in table.ap[:, 1]],
+            "instances": int(sum(len(g) for g in gts)), "predictions": int(sum(len(p) for p in preds))}
+
+
+def _row_name(method: str, seed: int, points: int, task: str = "semantic") -> str:
+    name = f"{method} seed {seed}, {'all' if points == 0 else points} points"
+    return name if task == "semantic" else f"{name}, instances"
+
+
+def _task(row: dict) -> str:
+    """A row's task (rows written before instance read-outs existed are semantic)."""
+    return row.get("task", "semantic")
 
 
 def _in_order(results: dict) -> dict:
-    """Rows by label budget (all points last), random init first, then by method and seed."""
+    """Rows by task (semantic first), label budget (all points last), random init first, then by method and seed."""
     def key(item):
         r = item[1]
-        return r["points"] or np.inf, r["method"] != "random init", r["method"], r["seed"]
+        return TASKS.index(_task(r)), r["points"] or np.inf, r["method"] != "random init", r["method"], r["seed"]
 
     return dict(sorted(results.items(), key=key))
 
@@ -120,7 +169,7 @@ def _in_order(results: dict) -> dict:
 def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "csc"), seeds=(0,),
                      random_seeds=(0,), points_per_scene=(20, 200), recipe: FinetuneRecipe | str = "compact",
                      split: str = "val", train_scans: int | None = None, eval_frames: int = 8,
-                     label_seed: int = 0, overwrite: bool = False, progress: bool = True,
+                     label_seed: int = 0, task: str = "semantic", overwrite: bool = False, progress: bool = True,
                      limit_scans: int | None = None, device="cpu") -> dict:
     """Fine-tune random initialisations and pre-trained backbones with few labels; score them on ``split``.
 
@@ -131,22 +180,25 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
     classifier layer and its frame order; the labelled points depend on ``label_seed`` alone, the same for
     every row. Each row fine-tunes on the first ``train_scans`` scans of the train split (None: all) and is
     scored on ``eval_frames`` frames of every ``split`` scan (``limit_scans``: the first N scans of each
-    split, for tests). Writes ``<out_dir>/finetune_metrics.json`` after each row (a rerun skips the rows it
-    holds, unless ``overwrite``, which starts afresh; a file of another setting is refused) and
-    ``finetune_tables.md`` (:func:`finetune_tables`); returns the per-row dict.
+    split, for tests). ``task``: one of :data:`TASKS` (module docstring); instance rows are named
+    "..., instances" and add :func:`instance_scores` to the mIoU. Writes ``<out_dir>/finetune_metrics.json``
+    after each row (a rerun skips the rows it holds, unless ``overwrite``, which starts afresh; a file of
+    another setting is refused) and ``finetune_tables.md`` (:func:`finetune_tables`); returns the per-row dict.
     """
     for variant in variants:  # before minutes of loading
         _check_variant(variant)
     for p in points_per_scene:
         check_int("points_per_scene", p, 0)
+    if task not in TASKS:
+        raise ValueError(f"task={task!r} is not a fine-tuning task; expected one of {TASKS}")
     recipe = RECIPES[recipe] if isinstance(recipe, str) else recipe
     models_dir, out = Path(models_dir), Path(out_dir)
     metrics_path = out / "finetune_metrics.json"
     setting = {"recipe": recipe.to_dict(), "split": split, "train_scans": train_scans, "eval_frames": eval_frames,
-               "label_seed": label_seed, "limit_scans": limit_scans}
+               "label_seed": label_seed, "limit_scans": limit_scans, "task": task}
     saved = {"setting": setting, "rows": {}} if overwrite else read_json(metrics_path, default={"setting": setting,
                                                                                                   "rows": {}})
-    if saved["setting"] != setting:
+    if {"task": "semantic", **saved["setting"]} != setting:
         raise ValueError(f"{metrics_path} holds a read-out of another setting ({saved['setting']}); "
                          f"write to another --out folder")
     results = saved["rows"]
@@ -162,18 +214,19 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
               if checkpoint_path(models_dir, variant, k).exists()]
     rows = [(points, method, k, path) for points in points_per_scene for method, k, path in inits]
     for points, method, k, path in tqdm(rows, desc="fine-tune read-outs", disable=not progress):
-        name = _row_name(method, k, points)
+        name = _row_name(method, k, points, task)
         if name in results:
             continue
         base = new_model("csc", voxel_size, k, device=device) if path is None else load_csc(path, device)
-        torch.manual_seed(k)  # the new classifier layer: the same for every initialisation of seed k
-        model = SparseSegmenter.from_pretrained(base)
-        dataset = LabelledFrameDataset(train, points, label_seed=label_seed, seed=k)
+        torch.manual_seed(k)  # the new layers: the same for every initialisation of seed k
+        model = SparseSegmenter.from_pretrained(base, offsets=task == "instance")
+        dataset = LabelledFrameDataset(train, points, label_seed=label_seed, seed=k, instances=task == "instance")
         run = finetune_segmenter(model, dataset, recipe, seed=k, progress=progress, device=device,
                                  desc=f"fine-tune {name}")
-        results[name] = {"method": method, "seed": k, "points": points, "labelled_points": dataset.labelled_points(),
-                         "train_seconds": round(run.seconds, 1), "final_loss": run.final.get("loss_ce"),
-                         **segmentation_scores(model, views)}
+        results[name] = {"method": method, "seed": k, "points": points, "task": task, "train_scans": len(train),
+                         "labelled_points": dataset.labelled_points(), "train_seconds": round(run.seconds, 1),
+                         "final_loss": run.final.get("loss_ce"), **segmentation_scores(model, views),
+                         **(instance_scores(model, views) if task == "instance" else {})}
         out.mkdir(parents=True, exist_ok=True)
         write_json(metrics_path, {"setting": setting, "rows": results})
     out.mkdir(parents=True, exist_ok=True)
@@ -183,23 +236,33 @@ def finetune_readout(data_dir, models_dir, out_dir, variants=("pointcontrast", "
 
 
 def finetune_tables(results: dict, split: str) -> str:
-    """Markdown: every row's mIoU and accuracy, then mIoU per method x label budget, mean (spread: max - min)
-    over seeds; rows by budget (all points last), random init first, then by method and seed. ``results``:
-    :func:`finetune_readout`'s rows (or several read-outs' merged, in any order)."""
+    """Markdown: every row's mIoU and accuracy (and mask mAP@0.5 of instance rows), then mIoU (semantic rows)
+    and mask mAP@0.5 (instance rows) per method x label budget, mean (spread: max - min) over seeds; rows in
+    :func:`_in_order`'s order. ``results``: :func:`finetune_readout`'s rows (or several read-outs' merged, in
+    any order)."""
     results = _in_order(results)
     lines = [f"### Fine-tuned with few labels, {split} scans (%)\n",
-             "| row | labelled points | mIoU | accuracy |", "|---|---:|---:|---:|"]
+             "| row | labelled points | mIoU | accuracy | mask mAP@0.5 |", "|---|---:|---:|---:|---:|"]
     for name, r in results.items():
-        lines.append(f"| {name} | {r['labelled_points']} | {100 * r['miou']:.1f} | {100 * r['accuracy']:.1f} |")
-    budgets = sorted({r["points"] for r in results.values()}, key=lambda p: p or np.inf)
-    lines += ["", f"### mIoU by labelled points per scene, mean over seeds (spread: max - min), {split} scans\n",
-              "| method | " + " | ".join("all" if p == 0 else str(p) for p in budgets) + " |",
-              "|---|" + "---:|" * len(budgets)]
-    for method in dict.fromkeys(r["method"] for r in results.values()):
-        cells = [[r["miou"] for r in results.values() if r["method"] == method and r["points"] == p] for p in budgets]
-        lines.append(f"| {method} | " + " | ".join(f"{_summary(c)} [{len(c)}]" if c else "-" for c in cells) + " |")
+        ap = f"{100 * r['map50']:.1f}" if "map50" in r else "-"
+        lines.append(f"| {name} | {r['labelled_points']} | {100 * r['miou']:.1f} | {100 * r['accuracy']:.1f} | {ap} |")
+    for task, metric, title in (("semantic", "miou", "mIoU"), ("instance", "map50", "Instance mask mAP@0.5")):
+        rows = [r for r in results.values() if _task(r) == task]
+        if not rows:
+            continue
+        budgets = sorted({r["points"] for r in rows}, key=lambda p: p or np.inf)
+        scans = {r.get("train_scans") for r in rows}
+        trained_on = f", fine-tuned on {scans.pop()} train scans" if len(scans) == 1 and None not in scans else ""
+        lines += ["", f"### {title} by labelled points per scene, mean over seeds (spread: max - min), {split} "
+                      f"scans{trained_on}\n",
+                  "| method | " + " | ".join("all" if p == 0 else str(p) for p in budgets) + " |",
+                  "|---|" + "---:|" * len(budgets)]
+        for method in dict.fromkeys(r["method"] for r in rows):
+            cells = [[r[metric] for r in rows if r["method"] == method and r["points"] == p] for p in budgets]
+            lines.append(f"| {method} | " + " | ".join(f"{_summary(c)} [{len(c)}]" if c else "-" for c in cells) + " |")
     lines.append("\n[n]: seeds. Per class, CLASSES 1..: "
-                 + ", ".join(c.name for c in CLASSES[1:]) + " (the rows' `iou` in finetune_metrics.json).")
+                 + ", ".join(c.name for c in CLASSES[1:]) + " (the rows' `iou` in finetune_metrics.json; instance "
+                 "rows' `ap50` per thing class).")
     return "\n".join(lines) + "\n"
 
 
