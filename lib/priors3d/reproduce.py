@@ -474,16 +474,21 @@ def _dense_cloud_steps(out: Path, quick: bool, data_dir: Path | None = None, see
 #: and the fine-tuning steps of every row.
 FINETUNE_POINTS = (20, 200)
 FINETUNE_STEPS = 1000
+#: The instance read-out's train scans, every point labelled: 12 of the 60 (20 %), the miniature of the
+#: dissertation's "limited reconstructions" instance setting (240 of ScanNet's 1,201 scenes).
+FINETUNE_INSTANCE_SCANS = 12
 
 
 def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds: int = 1) -> list[Step]:
     """``reproduce --experiment finetune`` (docs/csc.md §11): the main job's dataset, CSC and PointContrast
     pre-trained with the main recipe for each seed (:func:`_pretraining_steps`, with their frozen read-outs),
     then, one step per seed ("eval finetune", "eval finetune seed k"), ``eval finetune`` of random init,
-    PointContrast and CSC of that seed, one process per label budget of :data:`FINETUNE_POINTS` (side by
-    side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the quick recipe), each into
-    ``finetune-<points>-seed<k>/`` and resumed row by row. A rerun with more seeds runs only the new seeds'
-    steps, as it pre-trains only the new seeds."""
+    PointContrast and CSC of that seed: one process per label budget of :data:`FINETUNE_POINTS`, each into
+    ``finetune-<points>-seed<k>/``, and one for instance segmentation on the first
+    :data:`FINETUNE_INSTANCE_SCANS` train scans with every point labelled, into ``finetune-instances-seed<k>/``
+    (two processes side by side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the quick
+    recipe), each resumed row by row. A rerun with more seeds runs only the new seeds' steps, as it
+    pre-trains only the new seeds."""
     from .models.csc import CSCConfig
 
     steps = _pretraining_steps(out, quick, data_dir, seeds, None,
@@ -492,23 +497,27 @@ def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds:
     steps_argument = [] if quick else ["--steps", str(FINETUNE_STEPS)]
 
     def finetune_step(seed: int) -> Step:
-        folders = {points: out / f"finetune-{points}-seed{seed}" for points in FINETUNE_POINTS}
+        readouts = {f"{points} points": (out / f"finetune-{points}-seed{seed}", ["--points", str(points)])
+                    for points in FINETUNE_POINTS}
+        readouts["instances"] = (out / f"finetune-instances-seed{seed}",
+                                 ["--task", "instance", "--points", "0", "--train-scans", str(FINETUNE_INSTANCE_SCANS)])
 
         def run(resume: bool):
             jobs = []
-            for points, folder in folders.items():
+            for what, (folder, arguments) in readouts.items():
                 folder.mkdir(parents=True, exist_ok=True)
-                jobs.append((f"fine-tune {points} points, seed {seed}", [
+                jobs.append((f"fine-tune {what}, seed {seed}", [
                     "finetune", "--preset", recipe, "--data-dir", str(data_dir), "--models", str(models), "--out",
                     str(folder), "--variant", "pointcontrast,csc", "--seeds", str(seed), "--random-seeds", str(seed),
-                    "--points", str(points), *steps_argument, *([] if resume else ["--force"]), "--no-progress"],
+                    *arguments, *steps_argument, *([] if resume else ["--force"]), "--no-progress"],
                     folder / "finetune.log"))
             _train_in_parallel(jobs, models, "fine-tuning", command="eval")
 
         return Step("eval finetune" + (f" seed {seed}" if seed else ""),
-                    [{"recipe": recipe, "seed": seed, "steps": steps_argument, "points": list(FINETUNE_POINTS)}],
-                    [f / name for f in folders.values() for name in ("finetune_metrics.json", "finetune_tables.md")],
-                    run)
+                    [{"recipe": recipe, "seed": seed, "steps": steps_argument,
+                      "readouts": {what: arguments for what, (_, arguments) in readouts.items()}}],
+                    [folder / name for folder, _ in readouts.values()
+                     for name in ("finetune_metrics.json", "finetune_tables.md")], run)
 
     return steps + [finetune_step(k) for k in range(seeds)]
 

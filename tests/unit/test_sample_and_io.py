@@ -424,14 +424,15 @@ def test_the_dense_clouds_experiment_pre_trains_csc_and_pointcontrast_on_its_own
     assert evaluated["seeds"] == (0, 1)
 
 
-def test_the_finetune_experiment_pre_trains_then_fine_tunes_each_seed_one_process_per_label_budget(tmp_path,
-                                                                                                   monkeypatch):
+def test_the_finetune_experiment_pre_trains_then_fine_tunes_each_seed_per_label_budget_and_for_instances(tmp_path,
+                                                                                                         monkeypatch):
     monkeypatch.setenv("PRIORS3D_DATA_DIR", str(tmp_path / "main-data"))  # the main job's dataset
     steps = rep._steps(tmp_path, False, seeds=2, experiment="finetune")
     assert [s.name for s in steps] == ["make-data compact", "train csc", "train csc seed 1", "eval csc",
                                        "eval finetune", "eval finetune seed 1"]
     assert {p.name for p in steps[2].outputs} == {"csc_csc_seed1.pt", "csc_pointcontrast_seed1.pt"}
-    assert {p.parent.name for p in steps[-1].outputs} == {f"finetune-{k}-seed1" for k in rep.FINETUNE_POINTS}
+    assert {p.parent.name for p in steps[-1].outputs} == {f"finetune-{k}-seed1" for k in (*rep.FINETUNE_POINTS,
+                                                                                           "instances")}
     # a third seed adds its own steps and leaves the fingerprints of the first two seeds' steps as they were
     more = {s.name: s for s in rep._steps(tmp_path, False, seeds=3, experiment="finetune")}
     assert "eval finetune seed 2" in more
@@ -442,13 +443,17 @@ def test_the_finetune_experiment_pre_trains_then_fine_tunes_each_seed_one_proces
     steps[-1].run(resume=False)
     (command, jobs), = started
     assert command == "eval"
-    assert [name for name, _, _ in jobs] == [f"fine-tune {k} points, seed 1" for k in rep.FINETUNE_POINTS]
+    assert [name for name, _, _ in jobs] == [f"fine-tune {k} points, seed 1" for k in rep.FINETUNE_POINTS] + [
+        "fine-tune instances, seed 1"]
     arguments = jobs[0][1]
     assert arguments[0] == "finetune" and "--force" in arguments
     seeds = arguments.index("--seeds")
     assert arguments[seeds + 1:seeds + 4] == ["1", "--random-seeds", "1"]
     assert arguments[arguments.index("--points") + 1] == "20" and arguments[arguments.index("--steps") + 1] == "1000"
     assert str(tmp_path / "main-data") in arguments and jobs[0][2] == tmp_path / "finetune-20-seed1" / "finetune.log"
+    instances = jobs[-1][1]
+    assert instances[instances.index("--task") + 1] == "instance" and instances[instances.index("--points") + 1] == "0"
+    assert instances[instances.index("--train-scans") + 1] == str(rep.FINETUNE_INSTANCE_SCANS)
     started.clear()
     steps[-1].run(resume=True)
     assert "--force" not in started[0][1][0][1]
