@@ -486,7 +486,7 @@ def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds:
     PointContrast and CSC of that seed: one process per label budget of :data:`FINETUNE_POINTS`, each into
     ``finetune-<points>-seed<k>/``, and one for instance segmentation on the first
     :data:`FINETUNE_INSTANCE_SCANS` train scans with every point labelled, into ``finetune-instances-seed<k>/``
-    (two processes side by side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the quick
+    (that one first, the longest; two processes side by side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the quick
     recipe), each resumed row by row. A rerun with more seeds runs only the new seeds' steps, as it
     pre-trains only the new seeds."""
     from .models.csc import CSCConfig
@@ -497,10 +497,11 @@ def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds:
     steps_argument = [] if quick else ["--steps", str(FINETUNE_STEPS)]
 
     def finetune_step(seed: int) -> Step:
-        readouts = {f"{points} points": (out / f"finetune-{points}-seed{seed}", ["--points", str(points)])
-                    for points in FINETUNE_POINTS}
-        readouts["instances"] = (out / f"finetune-instances-seed{seed}",
-                                 ["--task", "instance", "--points", "0", "--train-scans", str(FINETUNE_INSTANCE_SCANS)])
+        # the instance rows first: they are the longest, so the other worker runs both label budgets meanwhile
+        instance_arguments = ["--task", "instance", "--points", "0", "--train-scans", str(FINETUNE_INSTANCE_SCANS)]
+        readouts = {"instances": (out / f"finetune-instances-seed{seed}", instance_arguments)}
+        readouts.update({f"{points} points": (out / f"finetune-{points}-seed{seed}", ["--points", str(points)])
+                         for points in FINETUNE_POINTS})
 
         def run(resume: bool):
             jobs = []

@@ -443,20 +443,20 @@ def test_the_finetune_experiment_pre_trains_then_fine_tunes_each_seed_per_label_
     steps[-1].run(resume=False)
     (command, jobs), = started
     assert command == "eval"
-    assert [name for name, _, _ in jobs] == [f"fine-tune {k} points, seed 1" for k in rep.FINETUNE_POINTS] + [
-        "fine-tune instances, seed 1"]
-    arguments = jobs[0][1]
+    assert [name for name, _, _ in jobs] == ["fine-tune instances, seed 1"] + [
+        f"fine-tune {k} points, seed 1" for k in rep.FINETUNE_POINTS]
+    arguments = jobs[1][1]
     assert arguments[0] == "finetune" and "--force" in arguments
     seeds = arguments.index("--seeds")
     assert arguments[seeds + 1:seeds + 4] == ["1", "--random-seeds", "1"]
     assert arguments[arguments.index("--points") + 1] == "20" and arguments[arguments.index("--steps") + 1] == "1000"
-    assert str(tmp_path / "main-data") in arguments and jobs[0][2] == tmp_path / "finetune-20-seed1" / "finetune.log"
-    instances = jobs[-1][1]
+    assert str(tmp_path / "main-data") in arguments and jobs[1][2] == tmp_path / "finetune-20-seed1" / "finetune.log"
+    instances = jobs[0][1]
     assert instances[instances.index("--task") + 1] == "instance" and instances[instances.index("--points") + 1] == "0"
     assert instances[instances.index("--train-scans") + 1] == str(rep.FINETUNE_INSTANCE_SCANS)
     started.clear()
     steps[-1].run(resume=True)
-    assert "--force" not in started[0][1][0][1]
+    assert all("--force" not in arguments for _, arguments, _ in started[0][1])
 
 
 def test_the_report_merges_the_fine_tuning_read_outs_of_every_budget(tmp_path):
