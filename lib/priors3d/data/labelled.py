@@ -26,8 +26,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..validation import check_int
 from ..geometry.camera import transform_points
+from ..validation import check_int
 from .pairs import augmented_frame, frame_instances, frame_labels
 from .scan import Scan
 
