@@ -24,6 +24,7 @@ __all__ = [
     "THING_NAMES",
     "STUFF_NAMES",
     "NUM_THINGS",
+    "THING_IDS",
     "class_by_name",
     "thing_index",
     "semantic_id",
@@ -66,9 +67,10 @@ VOID_ID = 0
 THING_NAMES: tuple[str, ...] = tuple(c.name for c in CLASSES if c.is_thing)
 STUFF_NAMES: tuple[str, ...] = tuple(c.name for c in CLASSES if not c.is_thing and c.id != VOID_ID)
 NUM_THINGS = len(THING_NAMES)
+#: Semantic ids of the thing classes (the ones that form instances), in thing-index order.
+THING_IDS: tuple[int, ...] = tuple(c.id for c in CLASSES if c.is_thing)
 
 _BY_NAME = {c.name: c for c in CLASSES}
-_THING_IDS = [c.id for c in CLASSES if c.is_thing]
 
 
 def class_by_name(name: str) -> SemanticClass:
@@ -81,16 +83,16 @@ def class_by_name(name: str) -> SemanticClass:
 
 def thing_index(sem_id: int) -> int:
     """Semantic id of a thing class (3..10) -> contiguous thing index (0..7)."""
-    if sem_id not in _THING_IDS:
-        raise ValueError(f"sem_id={sem_id} is not a thing class; expected one of {_THING_IDS}")
-    return _THING_IDS.index(sem_id)
+    if sem_id not in THING_IDS:
+        raise ValueError(f"sem_id={sem_id} is not a thing class; expected one of {THING_IDS}")
+    return THING_IDS.index(sem_id)
 
 
 def semantic_id(thing_idx: int) -> int:
     """Contiguous thing index (0..7) -> semantic id (3..10)."""
     if not 0 <= thing_idx < NUM_THINGS:
         raise ValueError(f"thing_idx={thing_idx} out of range; expected 0..{NUM_THINGS - 1}")
-    return _THING_IDS[thing_idx]
+    return THING_IDS[thing_idx]
 
 
 def color_table() -> np.ndarray:

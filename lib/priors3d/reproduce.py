@@ -486,8 +486,8 @@ def _finetune_steps(out: Path, quick: bool, data_dir: Path | None = None, seeds:
     PointContrast and CSC of that seed: one process per label budget of :data:`FINETUNE_POINTS`, each into
     ``finetune-<points>-seed<k>/``, and one for instance segmentation on the first
     :data:`FINETUNE_INSTANCE_SCANS` train scans with every point labelled, into ``finetune-instances-seed<k>/``
-    (that one first, the longest; two processes side by side, one thread each; :data:`FINETUNE_STEPS` steps a row, QUICK: the quick
-    recipe), each resumed row by row. A rerun with more seeds runs only the new seeds' steps, as it
+    (that one first, the longest; two processes side by side, one thread each; :data:`FINETUNE_STEPS` steps
+    a row, QUICK: the quick recipe), each resumed row by row. A rerun with more seeds runs only the new seeds' steps, as it
     pre-trains only the new seeds."""
     from .models.csc import CSCConfig
 

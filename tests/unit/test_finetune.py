@@ -13,7 +13,8 @@ from priors3d.data.datasets import load_split
 from priors3d.data.labelled import LabelledFrameDataset
 from priors3d.data.pairs import frame_instances, frame_labels
 from priors3d.models.csc import CSCConfig, ContrastiveSceneContexts
-from priors3d.models.segmenter import THING_IDS, SegmenterConfig, SparseSegmenter, cluster_instances
+from priors3d.classes import THING_IDS
+from priors3d.models.segmenter import SegmenterConfig, SparseSegmenter, cluster_instances
 from priors3d.nn.sparse import voxelize
 from priors3d.train.loop import PolyDecay
 

@@ -100,21 +100,20 @@ class LabelledFrameDataset(torch.utils.data.Dataset):
             for n in with_cloud:
                 start, stop = int(scan.point_offsets[n]), int(scan.point_offsets[n + 1])
                 self.frames.append((s, int(n)))
-                self._labelled[(s, int(n))] = chosen[(chosen >= start) & (chosen < stop)] - start
+                labelled = chosen[(chosen >= start) & (chosen < stop)] - start
+                self._labelled[(s, int(n))] = labelled
+                if instances:
+                    self._instances[(s, int(n))] = frame_instances(scan, int(n))[labelled]
             if instances:
                 self._centres.append(self._instance_centres(s, with_cloud))
 
     def _instance_centres(self, s: int, frames) -> np.ndarray:
         """(I + 1, 3) float64 world centre of each instance id of scan ``s`` (row 0 and ids without a labelled
-        point: 0): the mean of its labelled points; fills the labelled points' ids of ``frames``."""
+        point: 0): the mean of its labelled points over ``frames``."""
         scan = self.scans[s]
-        ids, xyz = [], []
-        for n in frames:
-            labelled = self._labelled[(s, int(n))]
-            self._instances[(s, int(n))] = frame_instances(scan, int(n))[labelled]
-            ids.append(self._instances[(s, int(n))])
-            xyz.append(scan.frame_points(int(n))[labelled].astype(np.float64))
-        ids, xyz = np.concatenate(ids), np.concatenate(xyz)
+        ids = np.concatenate([self._instances[(s, int(n))] for n in frames])
+        xyz = np.concatenate([scan.frame_points(int(n))[self._labelled[(s, int(n))]].astype(np.float64)
+                              for n in frames])
         count = int(ids.max()) + 1 if len(ids) else 1
         sums, sizes = np.zeros((count, 3)), np.zeros(count)
         np.add.at(sums, ids, xyz)

@@ -64,7 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..classes import CLASSES
+from ..classes import CLASSES, THING_IDS
 from ..geometry.camera import check_intrinsics
 from ..geometry.grid import VoxelGrid
 from ..io import read_json, save_npz, sha256_file, write_json
@@ -86,7 +86,6 @@ SCAN_SCHEMA_VERSION = 1
 SCAN_FORMAT = "priors3d.scan"
 REGENERATE_HINT = "regenerate it with `python -m priors3d make-data ...`"
 
-_THING_IDS = np.array([c.id for c in CLASSES if c.is_thing], dtype=np.int64)
 _PINHOLE = "a pinhole K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with finite entries and fx, fy > 0"
 _BOX_TOL = 1e-3  # voxels of slack when checking that a mask window lies inside its box
 
@@ -221,9 +220,9 @@ class Scan:
         # instances
         classes = _check_array("instance_classes", self.instance_classes, (None,), np.int32)
         M = len(classes)
-        if not np.isin(classes, _THING_IDS).all():
-            _fail("instance_classes", f"holds {sorted(set(classes.tolist()) - set(_THING_IDS.tolist()))}; "
-                                      f"expected thing ids {_THING_IDS.tolist()}")
+        if not np.isin(classes, THING_IDS).all():
+            _fail("instance_classes", f"holds {sorted(set(classes.tolist()) - set(THING_IDS))}; "
+                                      f"expected thing ids {list(THING_IDS)}")
         boxes = _check_array("boxes", self.boxes, (M, 6), np.float32)
         if not np.isfinite(boxes).all() or not (boxes[:, 3:] > boxes[:, :3]).all():
             _fail("boxes", "expected finite (xmin, ymin, zmin, xmax, ymax, zmax) rows with max > min")

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..classes import THING_NAMES, semantic_id
+from ..classes import THING_IDS, semantic_id
 from ..data.datasets import DetectionSample, detection_sample
 from ..data.scan import Scan
 from .instances import Instances, evaluate_instances, mask_iou
@@ -30,7 +30,6 @@ __all__ = ["DOMAINS", "domain_indices", "scan_instances", "predicted_instances",
            "run_name", "row_of", "seed_summary", "seed_summary_table"]
 
 DOMAINS = ("surface", "grid")
-_CLASS_IDS = [semantic_id(i) for i in range(len(THING_NAMES))]
 
 
 def _check_domain(domain: str) -> str:
@@ -60,7 +59,7 @@ def scan_instances(sample: DetectionSample, domain: str = "surface") -> tuple[In
         inst = sample.instance.flatten()[index]
         ids = torch.arange(1, len(sample.boxes) + 1)
         masks = (inst[None, :] == ids[:, None]).numpy()
-        void = ~np.isin(sample.semantic.flatten()[index].numpy(), np.array(_CLASS_IDS))
+        void = ~np.isin(sample.semantic.flatten()[index].numpy(), np.array(THING_IDS))
     classes = np.array([semantic_id(int(c)) for c in sample.labels], dtype=np.int64)
     return Instances(classes=classes, masks=masks, boxes=sample.boxes.numpy().astype(np.float64)), void
 
@@ -120,8 +119,8 @@ def evaluate_detector(model, scans: list[Scan], *, domain: str = "surface", boxe
         gts.append(gt)
         voids.append(void)
         preds.append(predicted_instances(sample, det, domain))
-    box = evaluate_instances(preds, gts, _CLASS_IDS, kind="box")
-    mask = evaluate_instances(preds, gts, _CLASS_IDS, kind="mask", void=voids) if with_masks else None
+    box = evaluate_instances(preds, gts, THING_IDS, kind="box")
+    mask = evaluate_instances(preds, gts, THING_IDS, kind="mask", void=voids) if with_masks else None
     return {"box": box, "mask": mask, "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])),
             "scans": timings, "instances": [(s.name, p, g) for s, p, g in zip(scans, preds, gts)]}
 
@@ -153,7 +152,7 @@ def choose_mask_threshold(model, scans: list[Scan], thresholds=MASK_THRESHOLDS) 
             preds[threshold].append(predicted_instances(sample, det.thresholded(threshold)))
     scores = {}  # threshold -> mask mAP@0.5 in %, None where no class has ground truth
     for threshold in thresholds:
-        mask = evaluate_instances(preds[threshold], gts, _CLASS_IDS, kind="mask", void=voids)
+        mask = evaluate_instances(preds[threshold], gts, THING_IDS, kind="mask", void=voids)
         value = float(mask.mean[list(mask.thresholds).index(0.5)])
         scores[threshold] = round(100.0 * value, 2) if np.isfinite(value) else None
     best = max(scores, key=lambda t: -1.0 if scores[t] is None else scores[t])
@@ -197,9 +196,9 @@ def evaluate_completion(model, scans: list[Scan], *, progress: bool = True, desc
         voids.append(void)
         surface_preds.append(predicted_instances(observed, det, "surface"))
     has_masks = getattr(det, "masks", None) is not None if scans else False
-    box = evaluate_instances(complete_preds, complete_gts, _CLASS_IDS, kind="box")
-    completion = evaluate_instances(complete_preds, complete_gts, _CLASS_IDS, kind="mask") if has_masks else None
-    segmentation = (evaluate_instances(surface_preds, surface_gts, _CLASS_IDS, kind="mask", void=voids)
+    box = evaluate_instances(complete_preds, complete_gts, THING_IDS, kind="box")
+    completion = evaluate_instances(complete_preds, complete_gts, THING_IDS, kind="mask") if has_masks else None
+    segmentation = (evaluate_instances(surface_preds, surface_gts, THING_IDS, kind="mask", void=voids)
                     if has_masks else None)
     return {"completion": completion, "box": box, "segmentation": segmentation,
             "seconds_per_scan": float(np.mean([t["seconds"] for t in timings])), "scans": timings,
@@ -270,7 +269,7 @@ def ap_by_completeness(instances, completeness, edges=COMPLETENESS_BINS, thresho
                                    pred.scores[keep]))
             gts.append(Instances(gt.classes[inside], gt.masks[inside],
                                  None if gt.boxes is None else gt.boxes[inside]))
-        table = evaluate_instances(preds, gts, _CLASS_IDS, iou_thresholds=(threshold,), kind="mask")
+        table = evaluate_instances(preds, gts, THING_IDS, iou_thresholds=(threshold,), kind="mask")
         ap = {name: float(v) for name, v, n in zip(table.class_names, table.ap[:, 0], table.num_gt) if n > 0}
         rows.append({"bin": [lo, hi], "objects": count, "map": float(table.mean[0]), "ap": ap})
     return rows

@@ -27,16 +27,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..classes import CLASSES
+from ..classes import CLASSES, THING_IDS
 from ..io import JsonConfig
 from ..nn.sparse import SparseTensor, voxel_mode, voxelize
 from ..nn.sparse_unet import SparseResUNet
 from ..validation import check_positive
 
-__all__ = ["STAGES", "SegmenterConfig", "SparseSegmenter", "cluster_instances", "THING_IDS"]
-
-#: Semantic ids of the classes that form instances (walls and floor do not; void is never predicted).
-THING_IDS = tuple(c.id for c in CLASSES if c.is_thing)
+__all__ = ["STAGES", "SegmenterConfig", "SparseSegmenter", "predicted_classes", "cluster_instances"]
 
 #: Fine-tuning is one stage.
 STAGES = ("finetune",)
@@ -148,16 +145,22 @@ class SparseSegmenter(nn.Module):
         return losses
 
 
+def predicted_classes(logits: torch.Tensor) -> torch.Tensor:
+    """(N,) int64 predicted class of each of N voxels from its (N, C) logits: void (0) is never predicted."""
+    return logits[:, 1:].argmax(1) + 1
+
+
 def cluster_instances(coords: torch.Tensor, logits: torch.Tensor, offsets: torch.Tensor, voxel_size: float,
                       radius: float = 1.5, min_voxels: int = 10) -> tuple[list, np.ndarray, np.ndarray]:
     """Instances of one view from its voxels' predictions (Section 5.6, after PointGroup's breadth-first search).
 
-    Each voxel of a predicted thing class (:data:`THING_IDS`) moves from its centre by its offset; two moved
-    voxels within ``radius`` voxels of each other (1.5, the public code's 3 cm at 2 cm voxels) with the same
-    predicted class are linked, and each connected group of at least ``min_voxels`` voxels is an instance of
-    that class, scored by the mean raw logit of the class over its voxels (the public code's validation). The
-    public code keeps groups of 50 voxels at 2 cm and then proposals of 100; our frames at 4 cm hold a
-    quarter as many voxels per area, and the evaluation skips regions under 10 voxels, so 10 is the default.
+    Each voxel of a predicted thing class (:data:`~priors3d.classes.THING_IDS`) moves from its centre by its
+    offset; two moved voxels within ``radius`` voxels of each other (1.5, the public code's 3 cm at 2 cm
+    voxels) with the same predicted class (:func:`predicted_classes`) are linked, and each connected group of
+    at least ``min_voxels`` voxels is an instance of that class, scored by the mean raw logit of the class over
+    its voxels (the public code's validation). The public code keeps groups of 50 voxels at 2 cm and then
+    proposals of 100; our frames at 4 cm hold a quarter as many voxels per area, and the evaluation skips
+    regions under 10 voxels, so 10 is the default.
 
     Args:
         coords: (N, 3) int voxel coordinates; logits: (N, C) class logits (void never predicted);
@@ -169,9 +172,8 @@ def cluster_instances(coords: torch.Tensor, logits: torch.Tensor, offsets: torch
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    logits = logits.detach().cpu().clone()
-    logits[:, 0] = -torch.inf
-    labels = logits.argmax(1).numpy()
+    logits = logits.detach().cpu()
+    labels = predicted_classes(logits).numpy()
     things = np.flatnonzero(np.isin(labels, THING_IDS))
     moved = (coords.cpu().numpy()[things] + 0.5) + offsets.detach().cpu().numpy()[things] / voxel_size
     pairs = cKDTree(moved).query_pairs(radius, output_type="ndarray") if len(things) else np.zeros((0, 2), int)

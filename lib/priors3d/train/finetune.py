@@ -30,14 +30,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..classes import CLASSES
+from ..classes import CLASSES, THING_IDS
 from ..data.datasets import load_split
 from ..data.labelled import LabelledFrameDataset
 from ..data.prepare import frame_point_spacing
 from ..eval.instances import Instances, evaluate_instances
 from ..eval.semantic import confusion_matrix, pixel_accuracy, semantic_iou
 from ..io import atomic_write_text, read_json, write_json
-from ..models.segmenter import STAGES, THING_IDS, SparseSegmenter, cluster_instances
+from ..models.segmenter import STAGES, SparseSegmenter, cluster_instances, predicted_classes
 from ..validation import check_int, check_positive
 from .csc import _check_variant, _summary, checkpoint_path, load_csc, new_model, probe_views
 from .detector import Recipe, train_on_chunks
@@ -107,9 +107,7 @@ def segmentation_scores(model: SparseSegmenter, views: list[tuple]) -> dict:
     num_classes = model.config.num_classes
     conf = np.zeros((num_classes, num_classes), np.int64)
     for view, labels, *_ in views:
-        logits = model(view.to(device)).cpu()
-        logits[:, 0] = -torch.inf
-        conf += confusion_matrix(logits.argmax(1), labels, num_classes)
+        conf += confusion_matrix(predicted_classes(model(view.to(device)).cpu()), labels, num_classes)
     iou = semantic_iou(conf)[1:]
     return {"miou": float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan"),
             "accuracy": pixel_accuracy(conf), "iou": [float(v) for v in iou],
